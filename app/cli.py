@@ -7,6 +7,8 @@ import argparse
 import importlib
 import sys
 
+from app.errors import CliError
+
 #: Subcommand modules, in the order `--help` lists them.
 COMMANDS = ("app.serve", "app.evaluate", "app.demos")
 
@@ -38,10 +40,6 @@ def main(argv: list[str] | None = None) -> int:
     except CliError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-
-
-class CliError(Exception):
-    """A user error: printed as one line, exit code 2."""
 
 
 if __name__ == "__main__":
