@@ -147,9 +147,7 @@ class TabletopEnv:
 
     def snapshot(self) -> SimSnapshot:
         d = self.data
-        cubes = {
-            c: np.concatenate([d.xpos[b], d.xquat[b]]) for c, b in self._cube_body.items()
-        }
+        cubes = {c: np.concatenate([d.xpos[b], d.xquat[b]]) for c, b in self._cube_body.items()}
         return SimSnapshot(
             time=self.time,
             tick=self.tick,

@@ -1,0 +1,72 @@
+"""Camera images for the UI: `top` and `wrist` rendered off the control thread at a few Hz.
+
+The renderer (and its GL context) lives on this feed's own thread. Each frame renders the
+sim's latest snapshot and hands the images to `on_frame`; if offscreen rendering is impossible
+the feed calls `on_error` once with the reason and stops.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+
+import mujoco
+import numpy as np
+
+from app.sim_thread import SimThread
+from scenes.render import CameraRenderer
+
+log = logging.getLogger(__name__)
+
+
+class CameraFeed:
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        sim: SimThread,
+        on_frame: Callable[[dict[str, np.ndarray]], None],
+        on_error: Callable[[str], None],
+        cameras: tuple[str, ...] = ("top", "wrist"),
+        rate_hz: float = 4.0,
+        size: int = 256,  # [px]
+    ) -> None:
+        self.model, self.sim = model, sim
+        self.on_frame, self.on_error = on_frame, on_error
+        self.cameras = cameras
+        self.period = 1.0 / rate_hz  # [s]
+        self.size = size
+        self.frames = 0
+        self.enabled = True
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="camera-feed", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def _run(self) -> None:
+        try:
+            renderer = CameraRenderer(self.model, self.size, self.size)
+        except Exception as e:
+            log.error("camera feed disabled: %s", e)
+            self.on_error(str(e))
+            return
+        last_tick = -1
+        try:
+            while not self._stop.is_set():
+                t0 = time.perf_counter()
+                snap = self.sim.latest()
+                if self.enabled and snap.tick != last_tick:
+                    last_tick = snap.tick
+                    self.on_frame(renderer.render(snap.qpos, self.cameras))
+                    self.frames += 1
+                self._stop.wait(max(0.0, self.period - (time.perf_counter() - t0)))
+        except Exception as e:
+            log.exception("camera feed crashed")
+            self.on_error(f"camera feed stopped: {e}")
+        finally:
+            renderer.close()

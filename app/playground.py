@@ -1,0 +1,179 @@
+"""`Playground`: builds the Viser server, the sim thread, the scene stream, the camera feed and
+the control panel, and wires them together. This is the composition root of the app."""
+
+from __future__ import annotations
+
+import logging
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import viser
+
+from app import web_assets
+from app.camera_feed import CameraFeed
+from app.drivers import JointTargetDriver
+from app.sim_thread import Reset, SetPaused, SimEvent, SimThread
+from app.viewer import SceneStreamer
+from scenes.env import TabletopEnv
+from scenes.so100 import MOTOR_NAMES, so100_limits
+
+log = logging.getLogger(__name__)
+
+LEVEL_COLOR = {"info": "blue", "warning": "yellow", "error": "red"}
+
+
+@dataclass(frozen=True)
+class ServeConfig:
+    host: str = "127.0.0.1"
+    port: int = 8080
+    data_dir: Path = Path("data")
+    seed: int = 0
+    camera_hz: float = 4.0  # [Hz] UI camera feed rate
+    verbose: bool = False  # viser's own logging
+
+
+class Playground:
+    """One running app: call `start()`, then read `url`; `stop()` frees the port."""
+
+    def __init__(self, config: ServeConfig) -> None:
+        self.config = config
+        self.env = TabletopEnv()
+        self.env.reset(config.seed)
+        self._seed = config.seed
+        self.sim = SimThread(self.env, on_event=self.notify)
+        self.joints = JointTargetDriver()
+        self.sim.set_driver(self.joints)
+        self.server = viser.ViserServer(
+            host=config.host, port=config.port, label="SmolVLA Playground", verbose=config.verbose
+        )
+        self.server.gui.configure_theme(**web_assets.theme())
+        cam = self.server.initial_camera
+        cam.position = (0.75, -0.55, 0.45)  # [m] looking at the workspace from the front right
+        cam.look_at = (0.18, 0.0, 0.05)
+        cam.up = (0.0, 0.0, 1.0)
+        cam.near = 0.01
+        self.streamer = SceneStreamer(self.server, self.env.model, self.sim)
+        self._build_gui()
+        self.cameras = CameraFeed(
+            self.env.model,
+            self.sim,
+            on_frame=self._on_camera_frame,
+            on_error=lambda msg: self._on_camera_error(msg),
+            rate_hz=config.camera_hz,
+        )
+        self._stop = threading.Event()
+        self._status_thread = threading.Thread(target=self._status_loop, daemon=True)
+
+    # ---- lifecycle ----------------------------------------------------------------------------
+    @property
+    def port(self) -> int:
+        return self.server.get_port()
+
+    @property
+    def url(self) -> str:
+        host = self.config.host
+        shown = "localhost" if host in ("127.0.0.1", "localhost") else host
+        if ":" in shown:
+            shown = f"[{shown}]"
+        return f"http://{shown}:{self.port}"
+
+    def start(self) -> None:
+        self.sim.start()
+        self.streamer.start()
+        self.cameras.start()
+        self._status_thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self.cameras.stop()
+        self.streamer.stop()
+        self.sim.stop()
+        self.sim.join(timeout=2.0)
+        self.server.stop()
+
+    # ---- messages to every browser -----------------------------------------------------------
+    def notify(self, event: SimEvent) -> None:
+        getattr(log, event.level if event.level != "info" else "info")(event.text)
+        for client in self.server.get_clients().values():
+            client.add_notification(
+                event.level.capitalize(),
+                event.text,
+                auto_close_seconds=8.0,
+                color=LEVEL_COLOR.get(event.level),
+            )
+
+    # ---- GUI -----------------------------------------------------------------------------------
+    def _build_gui(self) -> None:
+        gui = self.server.gui
+        gui.add_markdown(web_assets.read_text("help.md"))
+        self.status = gui.add_markdown("starting...")
+        reset = gui.add_button("Reset", hint="New seed: cubes placed anew, arm at home")
+        self.pause = gui.add_button("Pause", hint="Freeze / resume the physics")
+        reset.on_click(lambda _: self.reset())
+        self.pause.on_click(lambda _: self.toggle_pause())
+        with gui.add_folder("Cameras"):
+            blank = np.zeros((256, 256, 3), dtype=np.uint8)
+            self.cam_images = {
+                cam: gui.add_image(blank, label=f"{cam} ({role})", format="jpeg", jpeg_quality=80)
+                for cam, role in (("top", "camera1"), ("wrist", "camera2"))
+            }
+            self.cam_status = gui.add_markdown("")
+        with gui.add_folder("Joints", expand_by_default=False):
+            lim = so100_limits()
+            now = self.env.joints()
+            self.sliders = []
+            for i, motor in enumerate(MOTOR_NAMES):
+                unit = "0..100" if motor == "gripper" else "deg"
+                s = gui.add_slider(
+                    f"{motor} [{unit}]",
+                    min=float(np.floor(lim[i, 0])),
+                    max=float(np.ceil(lim[i, 1])),
+                    step=0.5,
+                    initial_value=float(np.round(now[i], 1)),
+                )
+                s.on_update(self._slider_cb(i))
+                self.sliders.append(s)
+
+    def _slider_cb(self, index: int):
+        def cb(event: viser.GuiEvent) -> None:
+            if event.client is None:  # set from Python (e.g. a reset), not by a person
+                return
+            self.joints.set_joint(index, float(event.target.value), self.sim.latest().target)
+
+        return cb
+
+    def reset(self, seed: int | None = None) -> None:
+        self._seed = self._seed + 1 if seed is None else seed
+        self.sim.submit(Reset(self._seed))
+
+    def toggle_pause(self) -> None:
+        paused = not self.sim.stats().paused
+        self.sim.submit(SetPaused(paused))
+        self.pause.label = "Resume" if paused else "Pause"
+
+    def _on_camera_frame(self, images: dict[str, np.ndarray]) -> None:
+        for cam, img in images.items():
+            self.cam_images[cam].image = img
+
+    def _on_camera_error(self, message: str) -> None:
+        self.cam_status.content = f"**Camera images unavailable:** {message}"
+        self.notify(SimEvent("error", message))
+
+    def status_text(self) -> str:
+        s = self.sim.stats()
+        n = len(self.server.get_clients())
+        state = "paused" if s.paused else "running"
+        return (
+            f"**sim** {s.sim_time:6.1f} s · **real-time factor** {s.rtf:4.2f} · "
+            f"**late ticks** {s.late_ticks} / {s.ticks} · **browsers** {n} · "
+            f"seed {self.env.seed} · {state}"
+        )
+
+    def _status_loop(self) -> None:
+        while not self._stop.wait(0.5):
+            try:
+                self.status.content = self.status_text()
+            except Exception:
+                log.exception("status update failed")

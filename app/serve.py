@@ -1,0 +1,68 @@
+"""`smolvla-playground serve`: start the playground and print the URL actually served."""
+
+from __future__ import annotations
+
+import argparse
+import errno
+import logging
+import socket
+import sys
+import time
+from pathlib import Path
+
+from app.errors import CliError
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("serve", help="start the browser playground (default: 127.0.0.1:8080)")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8080, help="port (default 8080)")
+    p.add_argument("--data-dir", type=Path, default=Path("data"), help="datasets, checkpoints")
+    p.add_argument("--seed", type=int, default=0, help="seed of the first scene")
+    p.set_defaults(func=run)
+
+
+def _check_bindable(host: str, port: int) -> None:
+    """Fail clearly if `host` cannot be bound at all; a busy port is handled by viser."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        try:
+            s.bind((host, 0))
+        except OSError as e:
+            raise CliError(f"cannot bind to {host}: {e.strerror}") from e
+    if not 0 <= port <= 65535:
+        raise CliError(f"--port must be 0..65535, got {port}")
+
+
+def _port_busy(host: str, port: int) -> bool:
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        try:
+            s.bind((host, port))
+        except OSError as e:
+            return e.errno == errno.EADDRINUSE
+    return False
+
+
+def run(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+    _check_bindable(args.host, args.port)
+    busy = args.port != 0 and _port_busy(args.host, args.port)
+    from app.playground import Playground, ServeConfig  # heavy imports after arg checks
+
+    app = Playground(
+        ServeConfig(host=args.host, port=args.port, data_dir=args.data_dir, seed=args.seed)
+    )
+    if busy and app.port != args.port:
+        print(f"port {args.port} is busy; serving on port {app.port} instead", flush=True)
+    app.start()
+    print(f"SmolVLA Playground at {app.url}  (Ctrl-C to stop)", flush=True)
+    try:
+        while app.sim.is_alive():
+            time.sleep(0.5)
+        print("the simulation thread stopped; see the log above", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        return 0
+    finally:
+        app.stop()

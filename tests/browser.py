@@ -1,0 +1,81 @@
+"""Driving the real Viser client in Debian Chromium with Playwright.
+
+The client's test hooks on `window` (`__viserSceneTree`, `__viserMutable`) are undocumented:
+every use of them is in this one module.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
+from pathlib import Path
+
+CHROMIUM = "/usr/bin/chromium"
+FLAGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--enable-unsafe-swiftshader",
+]
+
+
+def chromium_available() -> bool:
+    return Path(CHROMIUM).exists()
+
+
+@contextlib.contextmanager
+def browser_page(url: str, width: int = 1400, height: int = 900) -> Iterator:
+    """A Playwright page on `url`, connected to the viser server (Connecting... gone)."""
+    from playwright.sync_api import sync_playwright
+
+    # Playwright launches with a fresh temporary profile of its own (no --user-data-dir).
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=FLAGS)
+        try:
+            page = browser.new_page(viewport={"width": width, "height": height})
+            page.goto(url)
+            wait_connected(page)
+            yield page
+        finally:
+            browser.close()
+
+
+def wait_connected(page, timeout_ms: int = 60_000) -> None:
+    page.wait_for_function(
+        "() => window.__viserSceneTree !== undefined && "
+        "!document.body.innerText.includes('Connecting')",
+        timeout=timeout_ms,
+    )
+
+
+def scene_node_names(page) -> list[str]:
+    return page.evaluate(
+        "() => { const s = window.__viserSceneTree.getState();"
+        " return Object.keys(s.nodeFromName ?? s); }"
+    )
+
+
+def node_world_position(page, name: str) -> list[float] | None:
+    """World position of a scene node's three.js object, or None if it is not mounted yet."""
+    return page.evaluate(
+        """(name) => {
+            const obj = window.__viserMutable?.nodeRefFromName?.[name];
+            if (!obj) return null;
+            obj.updateWorldMatrix(true, false);
+            const e = obj.matrixWorld.elements;
+            return [e[12], e[13], e[14]];
+        }""",
+        name,
+    )
+
+
+def close_notifications(page) -> None:
+    """Close notices such as 'Software WebGL rendering detected' before a screenshot."""
+    for button in page.locator(".mantine-Notification-closeButton").all():
+        with contextlib.suppress(Exception):
+            button.click(timeout=1000)
