@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 from app.errors import CliError
@@ -30,10 +31,24 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+def _import_mujoco() -> None:
+    """Import MuJoCo once, up front, turning a broken OpenGL setup into one clear message."""
     try:
+        import mujoco  # noqa: F401
+    except Exception as e:  # PyOpenGL raises ImportError, AttributeError or OSError here
+        from scenes import EGL_HINT
+
+        gl = os.environ.get("MUJOCO_GL", "<unset>")
+        raise CliError(EGL_HINT.format(gl=gl) + f" ({type(e).__name__}: {e})") from e
+
+
+def main(argv: list[str] | None = None) -> int:
+    import app  # noqa: F401  (selects MUJOCO_GL=egl before mujoco loads)
+
+    try:
+        _import_mujoco()
+        parser = build_parser()
+        args = parser.parse_args(argv)
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         return 130

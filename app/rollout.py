@@ -14,11 +14,11 @@ from typing import Protocol
 
 import numpy as np
 
+from app.observe import SnapshotCameras, observation
 from policy.client import AsyncConfig, AsyncController
-from policy.features import IMAGE_SIZE
 from policy.types import Observation, Policy
 from policy.workers import InlineWorker
-from scenes.env import SimSnapshot, TabletopEnv
+from scenes.env import TabletopEnv
 from scenes.tabletop import CONTROL_HZ
 
 #: Called every tick before the env steps: (env, target (6,) or None = hold, observation).
@@ -56,19 +56,6 @@ class EpisodeResult:
             raise ValueError(f"inconsistent tick counts in {self}")
 
 
-def observation(
-    snap: SimSnapshot, task: str, images: dict[str, np.ndarray] | None = None
-) -> Observation:
-    """The `Observation` of one snapshot: joints, cubes, timestep = its control tick."""
-    return Observation(
-        timestep=snap.tick,
-        state=snap.joints,
-        task=task,
-        images=images or {},
-        cubes=snap.cubes,
-    )
-
-
 def run_episode(
     env: TabletopEnv,
     task: Task,
@@ -92,40 +79,34 @@ def run_episode(
     task.initialize_episode(env, np.random.default_rng(seed))
     policy.reset()
     text = instruction if instruction is not None else task.default_instruction
-    renderer = None
-    if policy.cameras:
-        from scenes.render import CameraRenderer  # needs an OpenGL context
-
-        renderer = CameraRenderer(env.model, IMAGE_SIZE, IMAGE_SIZE)
+    cameras = SnapshotCameras(env.model, policy.cameras)  # renders only if cameras are named
     controller = AsyncController(
         InlineWorker(policy, latency_s, CONTROL_HZ), policy.chunk_size, config
     )
     controller.start(text)
     max_ticks = math.ceil(task.time_limit_s * CONTROL_HZ - 1e-9)
+    latest: dict[int, Observation] = {}  # tick -> its observation, built at most once
+
+    def observe(text: str) -> Observation:
+        if env.tick not in latest:
+            latest.clear()
+            snap = env.snapshot()
+            latest[env.tick] = cameras(observation(snap, text), snap)
+        return latest[env.tick]
+
     success = False
     try:
         while env.tick < max_ticks:
-            tick_obs: list[Observation] = []
-
-            def observe(text: str, tick_obs: list[Observation] = tick_obs) -> Observation:
-                if not tick_obs:
-                    snap = env.snapshot()
-                    images = renderer.render(snap.qpos, policy.cameras) if renderer else None
-                    tick_obs.append(observation(snap, text, images))
-                return tick_obs[0]
-
-            if on_tick is not None:
-                observe(text)
+            obs = observe(text) if on_tick is not None else None
             action = controller.step(env.tick, observe)
             if on_tick is not None:
-                on_tick(env, action, tick_obs[0])
+                on_tick(env, action, obs)
             env.step(action)
             if task.success(env):
                 success = True
                 break
     finally:
-        if renderer is not None:
-            renderer.close()
+        cameras.close()
     s = controller.status()
     return EpisodeResult(
         seed=seed,

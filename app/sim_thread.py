@@ -85,7 +85,7 @@ class SimThread(threading.Thread):
         self.env = env
         self.period = 1.0 / control_hz  # [s]
         self._commands: queue.SimpleQueue[Command] = queue.SimpleQueue()
-        self._stop = threading.Event()
+        self._halt = threading.Event()
         self._paused = False
         self._driver: Driver | None = None
         self._on_event = on_event or (lambda e: log.info("%s: %s", e.level, e.text))
@@ -132,7 +132,7 @@ class SimThread(threading.Thread):
         )
 
     def stop(self) -> None:
-        self._stop.set()
+        self._halt.set()
 
     # ---- the loop ---------------------------------------------------------------------------
     def run(self) -> None:
@@ -146,7 +146,7 @@ class SimThread(threading.Thread):
 
     def _loop(self) -> None:
         deadline = time.perf_counter()
-        while not self._stop.is_set():
+        while not self._halt.is_set():
             start = time.perf_counter()
             self._apply_commands()
             if not self._paused:
@@ -162,7 +162,7 @@ class SimThread(threading.Thread):
             self._ticks += 1
             delay = deadline - time.perf_counter()
             if delay > 0:
-                self._stop.wait(delay)
+                self._halt.wait(delay)
 
     def _apply_commands(self) -> None:
         while True:

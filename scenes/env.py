@@ -114,7 +114,8 @@ class TabletopEnv:
         d = self.data
         if not (np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel))):
             return "NaN in the state"
-        for w in (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQPOS):
+        bad = mujoco.mjtWarning
+        for w in (bad.mjWARN_BADQPOS, bad.mjWARN_BADQVEL, bad.mjWARN_BADQACC, bad.mjWARN_BADCTRL):
             if d.warning[w].number > 0:
                 return f"MuJoCo warning {w.name}"
         return ""

@@ -82,7 +82,7 @@ class ArmIK:
 
     def forward(self, q_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """TCP position (3,) [m] and rotation (3, 3) for arm joints `q_rad` (6,) [rad]."""
-        self._set_q(q_rad)
+        self._set_q(q_rad, clip=False)
         d = self.configuration.data
         return d.site_xpos[self._site_id].copy(), d.site_xmat[self._site_id].reshape(3, 3).copy()
 
@@ -153,11 +153,11 @@ class ArmIK:
         return IKResult(q=q, pos_err=float(pos_err), rot_err=float(rot_err), iterations=it)
 
     # ---- internals ---------------------------------------------------------------------------
-    def _set_q(self, q_rad: np.ndarray) -> None:
-        """Load arm joints (6,) [rad], clipped inside the limit margin so the QP is feasible;
-        the jaw (which does not move the TCP) sits mid-range."""
+    def _set_q(self, q_rad: np.ndarray, clip: bool = True) -> None:
+        """Load arm joints (6,) [rad], by default clipped inside the limit margin so the QP is
+        feasible; the jaw (which does not move the TCP) sits mid-range."""
         q_full = self.configuration.q.copy()
-        q = np.clip(q_rad, self._lo, self._hi)
+        q = np.clip(q_rad, self._lo, self._hi) if clip else np.array(q_rad, dtype=np.float64)
         q[5] = 0.5 * (self._lo[5] + self._hi[5])
         q_full[self._qadr] = q
         self.configuration.update(q_full)

@@ -12,10 +12,7 @@ import os
 import mujoco
 import numpy as np
 
-EGL_HINT = (
-    "MuJoCo could not create an offscreen OpenGL context (MUJOCO_GL={gl}). On Linux install "
-    "EGL/Mesa (Debian: apt-get install libegl1 libgl1 libgles2) and set MUJOCO_GL=egl."
-)
+from scenes import EGL_HINT
 
 
 class RenderUnavailableError(RuntimeError):

@@ -84,8 +84,13 @@ def _yaw(quat: np.ndarray) -> float:
 
 
 def cube_poses(env: TabletopEnv) -> dict[str, np.ndarray]:
-    """colour -> (7,) pos [m] + quat wxyz, read from the env."""
-    return {c: arr for c, arr in env.snapshot().cubes.items()}
+    """colour -> (7,) pos [m] + quat wxyz, copied from the env's current state."""
+    m, d = env.model, env.data
+    out = {}
+    for c in CUBE_COLORS:
+        b = m.body(f"cube_{c}").id
+        out[c] = np.concatenate([d.xpos[b], d.xquat[b]])
+    return out
 
 
 def cube_at_rest(env: TabletopEnv, color: str) -> bool:

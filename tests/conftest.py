@@ -1,0 +1,41 @@
+"""Shared fixtures: a running playground on a free loopback port."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+ARTIFACTS = Path(__file__).resolve().parent / "artifacts"
+
+
+@pytest.fixture
+def artifacts() -> Path:
+    """Where tests save screenshots and logs for people to look at (gitignored)."""
+    ARTIFACTS.mkdir(exist_ok=True)
+    return ARTIFACTS
+
+
+@pytest.fixture
+def playground(tmp_path: Path) -> Iterator:
+    from app.playground import Playground, ServeConfig
+
+    app = Playground(ServeConfig(host="127.0.0.1", port=0, data_dir=tmp_path / "data"))
+    app.start()
+    try:
+        yield app
+    finally:
+        app.stop()
+
+
+@pytest.fixture
+def chromium() -> None:
+    from tests.browser import CHROMIUM, chromium_available
+
+    if not chromium_available():
+        pytest.fail(f"browser tests need Debian Chromium at {CHROMIUM}: apt-get install chromium")

@@ -1,0 +1,140 @@
+"""The scripted expert and its IK: convergence, limits, and whole episodes that succeed."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from policy.expert import ScriptedExpert
+from policy.instructions import InstructionError
+from policy.types import ActionChunk, Observation
+from scenes.env import TabletopEnv
+from scenes.ik import ArmIK, fingers_down_quat
+from scenes.so100 import JOINT_RANGES_RAD, so100_limits
+from scenes.tabletop import CONTROL_HZ, CUBE_HALF, HOME_QPOS
+from scenes.tasks import Task, make_task
+
+
+@pytest.fixture(scope="module")
+def env() -> TabletopEnv:
+    return TabletopEnv()
+
+
+@pytest.fixture(scope="module")
+def expert(env: TabletopEnv) -> ScriptedExpert:
+    return ScriptedExpert(env.model)
+
+
+# ---- IK ------------------------------------------------------------------------------------
+def test_ik_error_falls_and_reaches_a_5cm_target(env: TabletopEnv) -> None:
+    ik = ArmIK(env.model)
+    tcp0, _ = ik.forward(HOME_QPOS)
+    target = tcp0 + np.array([0.03, 0.03, -0.0283])  # about 5 cm away
+    one = ik.solve(HOME_QPOS, target, max_iters=1)
+    assert one.pos_err < np.linalg.norm(target - tcp0)
+    r = ik.solve(HOME_QPOS, target, pos_tol=1e-4)
+    assert r.pos_err < 1e-3 and r.iterations <= 10
+    tcp, _ = ik.forward(r.q)
+    np.testing.assert_allclose(tcp, target, atol=1e-3)
+
+
+@pytest.mark.parametrize("yaw_deg", [60.0, 90.0, 135.0])
+def test_ik_fingers_down_with_yaw(env: TabletopEnv, yaw_deg: float) -> None:
+    ik = ArmIK(env.model)
+    yaw = np.radians(yaw_deg)
+    target = np.array([0.22, 0.05, 0.05])
+    r = ik.solve(HOME_QPOS, target, fingers_down_quat(yaw))
+    assert r.pos_err < 1e-3 and r.rot_err < 1e-2 and r.iterations <= 30
+    tcp, R = ik.forward(r.q)
+    np.testing.assert_allclose(R[:, 1], [0, 0, 1], atol=1e-2)  # fingers (-y) point down
+    np.testing.assert_allclose(R[:, 0], [np.cos(yaw), np.sin(yaw), 0], atol=1e-2)
+
+
+def test_ik_unreachable_target_respects_limits(env: TabletopEnv) -> None:
+    ik = ArmIK(env.model)
+    before = env.data.qpos.copy()
+    target = np.array([0.8, 0.3, 0.4])  # far out of reach
+    r = ik.solve(HOME_QPOS, target, fingers_down_quat(0.0))
+    lo, hi = JOINT_RANGES_RAD.T
+    assert np.all(r.q >= lo - 1e-9) and np.all(r.q <= hi + 1e-9)
+    tcp, _ = ik.forward(r.q)
+    home_tcp, _ = ik.forward(HOME_QPOS)
+    assert np.linalg.norm(tcp - target) < np.linalg.norm(home_tcp - target)  # got closer
+    assert r.pos_err > 0.3
+    np.testing.assert_array_equal(env.data.qpos, before)  # its own MjData
+
+
+# ---- the expert ----------------------------------------------------------------------------
+def _observe(env: TabletopEnv, instruction: str) -> Observation:
+    snap = env.snapshot()
+    return Observation(env.tick, snap.joints, instruction, cubes=snap.cubes)
+
+
+def run_episode(
+    env: TabletopEnv, expert: ScriptedExpert, task: Task, seed: int, mid_task=None
+) -> bool:
+    """reset, then obs -> infer -> execute the 50 actions, until success or the time limit."""
+    task.initialize_episode(env, np.random.default_rng(seed))
+    chunks = 0
+    while env.tick < task.time_limit_s * CONTROL_HZ:
+        chunk = expert.infer(_observe(env, task.default_instruction))
+        chunks += 1
+        if mid_task is not None:
+            mid_task(env, chunks)
+        for action in chunk.actions:
+            env.step(action)
+            if task.success(env):
+                return True
+    return False
+
+
+CASES = [
+    ("pick_place", ("red",), 0),
+    ("pick_place", ("blue",), 1),
+    ("stack", ("red", "blue"), 0),
+    ("stack", ("green", "red"), 2),
+    ("sort", (), 0),
+]
+
+
+@pytest.mark.parametrize(("name", "args", "seed"), CASES)
+def test_expert_succeeds(env: TabletopEnv, expert: ScriptedExpert, name, args, seed) -> None:
+    assert run_episode(env, expert, make_task(name, *args), seed)
+
+
+def test_expert_recovers_when_the_cube_is_moved(env: TabletopEnv, expert: ScriptedExpert) -> None:
+    """Knock the cube out of the hand after the grasp: the expert picks it up again."""
+
+    def move(env: TabletopEnv, chunks: int) -> None:
+        if chunks == 2:  # after the first chunk the red cube is in the gripper
+            assert env.cube_pos("red")[2] > CUBE_HALF + 0.005
+            env.set_cube_pose("red", np.array([0.16, 0.06, CUBE_HALF]), 0.4)
+
+    assert run_episode(env, expert, make_task("pick_place", "red"), 0, mid_task=move)
+
+
+def test_chunk_contract_and_done(env: TabletopEnv, expert: ScriptedExpert) -> None:
+    task = make_task("pick_place", "green")
+    assert run_episode(env, expert, task, 3)
+    lo, hi = so100_limits().T
+    chunk: ActionChunk | None = None
+    for _ in range(4):  # after success it retreats, then says done and holds
+        obs = _observe(env, "Drop the GREEN block in the box.")
+        chunk = expert.infer(obs)
+        assert chunk.actions.shape == (expert.chunk_size, 6)
+        assert chunk.start_timestep == obs.timestep
+        assert np.all(chunk.actions >= lo - 1e-6) and np.all(chunk.actions <= hi + 1e-6)
+        if chunk.done:
+            break
+        for action in chunk.actions:
+            env.step(action)
+    assert chunk is not None and chunk.done
+    np.testing.assert_allclose(chunk.actions, chunk.actions[:1].repeat(50, axis=0))
+    assert task.success(env)
+
+
+def test_expert_refuses_bad_instructions(env: TabletopEnv, expert: ScriptedExpert) -> None:
+    env.reset(0)
+    with pytest.raises(InstructionError, match="no purple cube"):
+        expert.infer(_observe(env, "put the purple cube in the bin"))
+    assert expert.name == "scripted" and expert.cameras == () and expert.needs_cubes
