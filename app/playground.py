@@ -14,8 +14,12 @@ import viser
 from app import web_assets
 from app.camera_feed import CameraFeed
 from app.drivers import JointTargetDriver
+from app.policy_panel import PolicyPanel
+from app.policy_runtime import PolicyRuntime
 from app.sim_thread import Reset, SetPaused, SimEvent, SimThread
 from app.viewer import SceneStreamer
+from policy.client import AsyncConfig
+from policy.expert import ScriptedExpert
 from scenes.env import TabletopEnv
 from scenes.so100 import MOTOR_NAMES, so100_limits
 
@@ -55,7 +59,16 @@ class Playground:
         cam.up = (0.0, 0.0, 1.0)
         cam.near = 0.01
         self.streamer = SceneStreamer(self.server, self.env.model, self.sim)
-        self._build_gui()
+        self.runtime = PolicyRuntime(self.env.model, ScriptedExpert(self.env.model), AsyncConfig())
+        self._build_header()
+        self.panel = PolicyPanel(
+            self.server,
+            self.sim,
+            self.runtime,
+            on_run=lambda: self.sim.set_driver(self.runtime.driver),
+            notify=lambda level, text: self.notify(SimEvent(level, text)),
+        )
+        self._build_views()
         self.cameras = CameraFeed(
             self.env.model,
             self.sim,
@@ -83,10 +96,13 @@ class Playground:
         self.sim.start()
         self.streamer.start()
         self.cameras.start()
+        self.panel.start()
         self._status_thread.start()
 
     def stop(self) -> None:
         self._stop.set()
+        self.panel.stop()
+        self.runtime.close()
         self.cameras.stop()
         self.streamer.stop()
         self.sim.stop()
@@ -105,20 +121,23 @@ class Playground:
             )
 
     # ---- GUI -----------------------------------------------------------------------------------
-    def _build_gui(self) -> None:
+    def _build_header(self) -> None:
         gui = self.server.gui
-        gui.add_markdown(web_assets.read_text("help.md"))
+        with gui.add_folder("About", expand_by_default=False):
+            gui.add_markdown(web_assets.read_text("help.md"))
         self.status = gui.add_markdown("starting...")
         reset = gui.add_button("Reset", hint="New seed: cubes placed anew, arm at home")
         self.pause = gui.add_button("Pause", hint="Freeze / resume the physics")
         reset.on_click(lambda _: self.reset())
         self.pause.on_click(lambda _: self.toggle_pause())
+
+    def _build_views(self) -> None:
+        gui = self.server.gui
         with gui.add_folder("Cameras"):
-            blank = np.zeros((256, 256, 3), dtype=np.uint8)
-            self.cam_images = {
-                cam: gui.add_image(blank, label=f"{cam} ({role})", format="jpeg", jpeg_quality=80)
-                for cam, role in (("top", "camera1"), ("wrist", "camera2"))
-            }
+            blank = np.zeros((256, 512, 3), dtype=np.uint8)
+            self.cam_image = gui.add_image(
+                blank, label="top (camera1) | wrist (camera2)", format="jpeg", jpeg_quality=80
+            )
             self.cam_status = gui.add_markdown("")
         with gui.add_folder("Joints", expand_by_default=False):
             lim = so100_limits()
@@ -140,9 +159,17 @@ class Playground:
         def cb(event: viser.GuiEvent) -> None:
             if event.client is None:  # set from Python (e.g. a reset), not by a person
                 return
+            self.take_over()
             self.joints.set_joint(index, float(event.target.value), self.sim.latest().target)
 
         return cb
+
+    def take_over(self) -> None:
+        """Manual control from now: the policy run stops, the arm holds where it is."""
+        if self.sim.driver is not self.joints:
+            self.runtime.stop()
+            self.joints.set(self.sim.latest().target)
+            self.sim.set_driver(self.joints)
 
     def reset(self, seed: int | None = None) -> None:
         self._seed = self._seed + 1 if seed is None else seed
@@ -154,8 +181,7 @@ class Playground:
         self.pause.label = "Resume" if paused else "Pause"
 
     def _on_camera_frame(self, images: dict[str, np.ndarray]) -> None:
-        for cam, img in images.items():
-            self.cam_images[cam].image = img
+        self.cam_image.image = np.concatenate([images["top"], images["wrist"]], axis=1)
 
     def _on_camera_error(self, message: str) -> None:
         self.cam_status.content = f"**Camera images unavailable:** {message}"
@@ -165,10 +191,11 @@ class Playground:
         s = self.sim.stats()
         n = len(self.server.get_clients())
         state = "paused" if s.paused else "running"
+        driver = "policy" if self.sim.driver is self.runtime.driver else "manual"
         return (
             f"**sim** {s.sim_time:6.1f} s · **real-time factor** {s.rtf:4.2f} · "
             f"**late ticks** {s.late_ticks} / {s.ticks} · **browsers** {n} · "
-            f"seed {self.env.seed} · {state}"
+            f"seed {self.env.seed} · {state} · control: {driver}"
         )
 
     def _status_loop(self) -> None:

@@ -76,6 +76,13 @@ def node_world_position(page, name: str) -> list[float] | None:
 
 def close_notifications(page) -> None:
     """Close notices such as 'Software WebGL rendering detected' before a screenshot."""
-    for button in page.locator(".mantine-Notification-closeButton").all():
+    for button in page.locator(".mantine-Notification-root button").all():
         with contextlib.suppress(Exception):
             button.click(timeout=1000)
+
+
+def gui_input(page, label: str):
+    """The input of the viser GUI control labelled `label` (its <label> is not linked by id)."""
+    label_el = page.locator("label").filter(has_text=label).first
+    row = label_el.locator("xpath=ancestor::div[contains(@class, 'mantine-Flex-root')][1]")
+    return row.locator("input").first
