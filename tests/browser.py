@@ -38,6 +38,7 @@ def browser_page(url: str, width: int = 1400, height: int = 900) -> Iterator:
         browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=FLAGS)
         try:
             page = browser.new_page(viewport={"width": width, "height": height})
+            page.set_default_timeout(120_000)  # software WebGL on 2 shared cores is slow
             page.goto(url)
             wait_connected(page)
             yield page
@@ -86,3 +87,14 @@ def gui_input(page, label: str):
     label_el = page.locator("label").filter(has_text=label).first
     row = label_el.locator("xpath=ancestor::div[contains(@class, 'mantine-Flex-root')][1]")
     return row.locator("input").first
+
+
+def node_visible(page, name: str) -> bool:
+    """Whether a scene node is mounted and visible in the browser."""
+    return bool(
+        page.evaluate(
+            "(name) => { const o = window.__viserMutable?.nodeRefFromName?.[name];"
+            " return !!o && o.visible; }",
+            name,
+        )
+    )
