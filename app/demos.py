@@ -61,6 +61,20 @@ def _check(args: argparse.Namespace) -> Any:
     return task
 
 
+class TickLog:
+    """`on_tick` hook: the sim state, measured joints and commanded targets of every tick."""
+
+    def __init__(self) -> None:
+        self.qpos: list[np.ndarray] = []  # (nq,) each
+        self.states: list[np.ndarray] = []  # (6,) SO-100 units
+        self.actions: list[np.ndarray] = []  # (6,) SO-100 units
+
+    def __call__(self, env: Any, action: np.ndarray | None, obs: Any) -> None:
+        self.qpos.append(env.data.qpos.copy())
+        self.states.append(env.joints())
+        self.actions.append(env.target() if action is None else np.asarray(action, float))
+
+
 def run(args: argparse.Namespace) -> int:
     task = _check(args)
     from app.rollout import run_episode
@@ -84,15 +98,7 @@ def run(args: argparse.Namespace) -> int:
         if args.randomize:
             env = TabletopEnv(random_options(np.random.default_rng(10_000 + seed)))
             expert = ScriptedExpert(env.model)
-        qpos: list[np.ndarray] = []
-        states: list[np.ndarray] = []
-        actions: list[np.ndarray] = []
-
-        def record(e: TabletopEnv, action: np.ndarray | None, obs: Any) -> None:
-            qpos.append(e.data.qpos.copy())
-            states.append(e.joints())
-            actions.append(e.target() if action is None else np.asarray(action, float))
-
+        record = TickLog()
         instruction = task.instructions()[seed % len(task.instructions())]
         t_sim = time.perf_counter()
         result = run_episode(env, task, expert, seed=seed, instruction=instruction, on_tick=record)
@@ -102,9 +108,9 @@ def run(args: argparse.Namespace) -> int:
             bar.set_postfix(kept=kept, failed=len(failed_seeds))
             continue
         timing = writer.write_episode_from_qpos(
-            np.array(qpos),
-            np.array(states, np.float32),
-            np.array(actions, np.float32),
+            np.array(record.qpos),
+            np.array(record.states, np.float32),
+            np.array(record.actions, np.float32),
             instruction,
             model=env.model,
         )
