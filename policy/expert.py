@@ -3,10 +3,18 @@
 It reads the measured joints (`Observation.state`, SO-100 units), the cube poses
 (`Observation.cubes`) and the instruction (`Observation.task`, parsed by
 `policy.instructions`). Each `infer` infers the phase from the state alone (is the cube in the
-gripper? is it already placed?), plans a few IK waypoints (above the cube, grasp, lift, above
-the goal, release, retreat), interpolates them in joint space and returns the first
-`chunk_size` ticks. Nothing of the plan is kept between calls, so a cube moved mid-task is
-simply re-planned for. Lengths [m], angles [rad] unless named `_deg`, time in control ticks.
+gripper, half grasped or half released? is it already placed?), plans a few IK waypoints
+(above the cube, grasp, lift, above the goal, release, retreat), times them with
+`policy.trajectory.JointPath` and returns the first `chunk_size` ticks.
+
+Nothing of the plan is kept between calls, so a cube moved mid-task is simply re-planned for.
+Plans are built to be *consistent* under replanning, which asynchronous inference does every
+few ticks: constant-speed joint lines without an ease-in (a replan from a later point of the
+same move continues it at the same speed), decelerations that depend on the distance left, a
+jaw that closes or opens from its measured value (a half-done grasp or release is resumed,
+never undone), and holds that state-based phase tests make unnecessary once their purpose
+(the jaw stalled on the cube, the cube let go) is visible in the state.
+Lengths [m], angles [rad] unless named `_deg`, time in control ticks.
 """
 
 from __future__ import annotations
@@ -19,6 +27,7 @@ import mujoco
 import numpy as np
 
 from policy.instructions import parse_instruction
+from policy.trajectory import JointPath, PathTiming
 from policy.types import ActionChunk, Observation
 from scenes.ik import ArmIK, fingers_down_quat
 from scenes.so100 import sim_to_so100, so100_to_sim
@@ -36,9 +45,18 @@ GRIP_OPEN: Final = 32.0  # SO-100 gripper value while approaching (about 4.5 cm 
 #: How far the open moving jaw reaches from the cube centre along the closing axis [m].
 MOVING_JAW_REACH: Final = 0.035
 GRIP_CLOSED: Final = 0.0  # commanded when grasping; the jaw stalls on the cube
+GRIP_STALL: Final = 18.3  # measured gripper value with the jaw stalled on a 2.5 cm cube
+#: Measured below this (and above `GRIP_SHUT`) the jaw has closed on the cube; between this and
+#: `GRIP_EMPTY_OPEN` it is half closed or half open.
+GRIP_HELD: Final = 21.5
+#: How fast the jaw servo moves after a step of its target (measured: 32 -> 18 in 3 ticks).
+JAW_UNITS_PER_TICK: Final = 6.0
+GRIP_EMPTY_OPEN: Final = 30.0  # measured above this, the jaws hold nothing
+GRIP_SHUT: Final = 5.0  # measured below this, the jaws closed on nothing
 ZONE_INWARD: Final = 0.015  # [m] release point offset from a zone centre towards the base
 #: Cube centre in the TCP frame when grasped [m]: 2 mm off the fixed jaw's pad, pad height.
 GRASP_IN_TCP: Final = np.array([-0.0065, -0.0050, 0.0])  # (3,)
+RELEASE_TOL: Final = 0.015  # [m] a cube this close to its goal, in a half-open hand, is let go
 
 
 @dataclass(frozen=True)
@@ -47,44 +65,20 @@ class ExpertConfig:
 
     approach_height: float = 0.06  # [m] above the cube centre before descending
     carry_height: float = 0.085  # [m] TCP height while carrying
-    joint_speed: float = 1.6  # [rad/s] peak joint speed of a move
-    min_move_ticks: int = 6
-    close_ticks: int = 12  # ticks spent closing the jaws
-    open_ticks: int = 8  # ticks spent opening them at the goal
+    timing: PathTiming = PathTiming()  # joint and jaw speeds [rad/s]
+    close_hold_ticks: int = 4  # ticks held after the jaw should have stalled on the cube
+    open_hold_ticks: int = 1  # ticks held after the jaw should be open, for the cube to drop
+    settle_ticks: int = 3  # ticks held at the release point before opening
+    retreat_height: float = 0.05  # [m] TCP lift after a release
     pos_tol: float = 0.004  # [m] accept an IK solution this close
     near_tol: float = 0.006  # [m] "already there"
+    lift_clear_tol: float = 0.02  # [m] xy this far off the cube and low: lift before moving
 
     def __post_init__(self) -> None:
-        if not 0 < self.approach_height < 0.2 or self.joint_speed <= 0:
+        if not 0 < self.approach_height < 0.2 or self.carry_height <= 0:
             raise ValueError(f"bad expert config {self}")
-
-
-class _Plan:
-    """Joint-space waypoints, turned into ticks of absolute targets [rad]."""
-
-    def __init__(self, q0: np.ndarray, speed: float, min_ticks: int) -> None:
-        self.rows: list[np.ndarray] = []
-        self.q = q0.copy()  # (6,) [rad]
-        self.speed = speed
-        self.min_ticks = min_ticks
-
-    def move(self, q: np.ndarray, ticks: int | None = None) -> None:
-        """Smooth (cosine) joint interpolation from the last waypoint to `q` (6,) [rad]."""
-        dq = q - self.q
-        peak = float(np.max(np.abs(dq[:5])))  # [rad]
-        n = ticks or max(self.min_ticks, int(np.ceil(peak / self.speed * CONTROL_HZ)))
-        s = (1 - np.cos(np.pi * np.arange(1, n + 1) / n)) / 2  # (n,)
-        self.rows.extend(self.q + s[:, None] * dq[None, :])
-        self.q = q.copy()
-
-    def hold(self, ticks: int) -> None:
-        self.rows.extend([self.q.copy()] * ticks)
-
-    def ticks(self, n: int) -> np.ndarray:
-        """The first `n` targets (n, 6) [rad]; the last one is held if the plan is shorter."""
-        rows = self.rows[:n] or [self.q]
-        rows = rows + [rows[-1]] * (n - len(rows))
-        return np.array(rows)
+        if min(self.close_hold_ticks, self.open_hold_ticks) < 0:
+            raise ValueError(f"hold ticks must be >= 0, got {self}")
 
 
 class ScriptedExpert:
@@ -110,8 +104,8 @@ class ScriptedExpert:
         t0 = time.perf_counter()
         task = parse_instruction(obs.task).build()
         q = so100_to_sim(obs.state)  # (6,) [rad]
-        plan, done = self._plan(task, q, obs.cubes)
-        actions = sim_to_so100(plan.ticks(self.chunk_size))  # (H, 6)
+        path, done = self._plan(task, q, obs.cubes)
+        actions = sim_to_so100(path.ticks(self.chunk_size))  # (H, 6)
         return ActionChunk(
             start_timestep=obs.timestep,
             actions=actions,
@@ -120,29 +114,94 @@ class ScriptedExpert:
             done=done,
         )
 
-    # ---- planning ----------------------------------------------------------------------------
-    def _plan(self, task: Task, q: np.ndarray, cubes: dict[str, np.ndarray]) -> tuple[_Plan, bool]:
+    # ---- planning: which phase the state is in -----------------------------------------------
+    def _plan(
+        self, task: Task, q: np.ndarray, cubes: dict[str, np.ndarray]
+    ) -> tuple[JointPath, bool]:
         cfg = self.config
-        plan = _Plan(q, cfg.joint_speed, cfg.min_move_ticks)
+        path = JointPath(q, cfg.timing)
         tcp, R = self.ik.forward(q)
+        grip = float(sim_to_so100(q)[5])
         color = next((c for c in task.colors if not task.placed(c, cubes)), None)
         if color is None:  # done: open, back off upwards, hold
-            q_open = self._with_grip(q, GRIP_OPEN)
-            if tcp[2] < cfg.carry_height - 0.01:
-                plan.move(q_open, cfg.open_ticks)
-                self._move_to(plan, tcp + [0, 0, cfg.carry_height - tcp[2]], None)
-            return plan, tcp[2] >= cfg.carry_height - 0.01
+            self._back_off(path, tcp)
+            return path, tcp[2] >= cfg.carry_height - 0.01
         cube = cubes[color]
-        if self._holding(q, tcp, R, cube[:3]):
-            self._place(plan, task, color, cube, tcp, R, cubes)
+        in_hand = self._in_hand(tcp, R, cube[:3]) and GRIP_SHUT < grip < GRIP_EMPTY_OPEN
+        goal, goal_yaw = self._goal(task, color, cubes)
+        if in_hand and grip >= GRIP_HELD and np.linalg.norm(cube[:3] - goal) < RELEASE_TOL:
+            self._release(path, tcp)  # half open at the goal: keep opening
+        elif in_hand and grip < GRIP_HELD:
+            self._place(path, goal, goal_yaw, cube, tcp, R)
+        elif isinstance(task, PickPlace) and _in_bin(cube[:2]):
+            self._back_off(path, tcp)  # let go above the bin: wait while it drops in
+            return path, False
         else:
-            others = tuple(p[:3] for c, p in cubes.items() if c != color)
-            self._pick(plan, cube, tcp, others)
-        return plan, False
+            self._pick_and_place(path, task, color, cubes)
+        # Plan on through the cubes still to do, so that the chunk (and a chunk computed
+        # while this one executes) never runs out into a hold that a replan would not repeat.
+        pending = [c for c in task.colors if c != color and not task.placed(c, cubes)]
+        for c in pending:
+            self._pick_and_place(path, task, c, cubes)
+        if not self._covers_chunk(path):
+            tcp, _ = self.ik.forward(path.q)
+            self._back_off(path, tcp)
+        return path, False
+
+    def _covers_chunk(self, path: JointPath) -> bool:
+        """The path is longer than a chunk: planning further would not change the chunk."""
+        return path.duration_s * CONTROL_HZ > self.chunk_size
+
+    def _pick_and_place(
+        self, path: JointPath, task: Task, color: str, cubes: dict[str, np.ndarray]
+    ) -> None:
+        """Pick cube `color` from where the path ends, then place it, predicting the grasp;
+        stops early once the path covers a chunk."""
+        if self._covers_chunk(path):
+            return
+        cube = cubes[color]
+        tcp, _ = self.ik.forward(path.q)
+        others = tuple(p[:3] for c, p in cubes.items() if c != color)
+        self._pick(path, cube, tcp, others)
+        if self._covers_chunk(path):
+            return
+        tcp, R = self.ik.forward(path.q)
+        in_hand = np.r_[tcp + R @ GRASP_IN_TCP, cube[3:]]  # (7,) where the grasp holds it
+        goal, goal_yaw = self._goal(task, color, cubes)
+        self._place(path, goal, goal_yaw, in_hand, tcp, R)
+
+    # ---- planning: the phases ----------------------------------------------------------------
+    def _jaw(self, path: JointPath, grip: float, grip_now: float, extra_ticks: int) -> None:
+        """Step the jaw target to `grip` and hold the arm while the jaw gets from the measured
+        `grip_now` to where it stops (`GRIP_STALL` on a cube when closing), plus `extra_ticks`.
+        Anchored to the measured jaw, a replan mid-way resumes rather than restarts it."""
+        stop = max(grip, GRIP_STALL) if grip < grip_now else grip - 2.0
+        ticks = int(np.ceil(max(0.0, abs(grip_now - stop)) / JAW_UNITS_PER_TICK))
+        path.q = self._with_grip(path.q, grip)
+        path.hold(ticks + extra_ticks)
+
+    def _open(self, path: JointPath) -> None:
+        """Open the jaws from their measured value and wait until they are open."""
+        grip_now = float(sim_to_so100(path.q)[5])
+        if grip_now < GRIP_OPEN - 2.0:
+            self._jaw(path, GRIP_OPEN, grip_now, self.config.open_hold_ticks)
+
+    def _back_off(self, path: JointPath, tcp: np.ndarray) -> None:
+        """Open the jaws (from where they are) and rise to the carry height."""
+        cfg = self.config
+        if tcp[2] < cfg.carry_height - 0.01:
+            self._open(path)
+            self._move_to(path, tcp + [0, 0, cfg.carry_height - tcp[2]], None)
+
+    def _release(self, path: JointPath, tcp: np.ndarray) -> None:
+        """Open the jaws from their measured value, let the cube drop free, retreat up."""
+        self._open(path)
+        self._move_to(path, tcp + [0, 0, self.config.retreat_height], None)
 
     def _pick(
-        self, plan: _Plan, cube: np.ndarray, tcp: np.ndarray, others: tuple[np.ndarray, ...]
+        self, path: JointPath, cube: np.ndarray, tcp: np.ndarray, others: tuple[np.ndarray, ...]
     ) -> None:
+        """Above the cube, straight down, close (from the measured jaw), lift."""
         cfg = self.config
         yaw = self._grasp_yaw(cube[:3], _yaw(cube[3:]), others)
         quat = fingers_down_quat(yaw)
@@ -151,35 +210,37 @@ class ScriptedExpert:
         grasp = cube[:3] - GRASP_IN_TCP[0] * x_axis - np.array([0, 0, GRASP_IN_TCP[1]])
         grasp[2] = max(grasp[2], CUBE_HALF - GRASP_IN_TCP[1])
         above = grasp + [0, 0, cfg.approach_height]
-        q_now = plan.q
         at_grasp = np.linalg.norm(tcp - grasp) < cfg.near_tol
-        over = np.linalg.norm(tcp[:2] - grasp[:2]) < cfg.near_tol and tcp[2] > grasp[2]
-        if not at_grasp:
-            if not over:
-                if tcp[2] < above[2] - 0.02:  # get clear of the cubes first
-                    lift = tcp + [0, 0, above[2] - tcp[2]]
-                    self._move_to(plan, lift, None, grip=GRIP_OPEN)
-                self._move_to(plan, above, quat, grip=GRIP_OPEN)
-            elif plan.q[5] < so100_to_sim(np.r_[np.zeros(5), GRIP_OPEN - 5])[5]:
-                plan.move(self._with_grip(q_now, GRIP_OPEN), cfg.open_ticks)
-            self._descend(plan, grasp, quat)
-        plan.move(self._with_grip(plan.q, GRIP_CLOSED), cfg.close_ticks)
-        plan.hold(4)
-        self._move_to(plan, grasp + [0, 0, cfg.carry_height - grasp[2]], quat)
+        xy_off = float(np.linalg.norm(tcp[:2] - grasp[:2]))
+        over = xy_off < cfg.near_tol and tcp[2] > grasp[2]
+        grip = float(sim_to_so100(path.q)[5])
+        closing = at_grasp and GRIP_SHUT <= grip < GRIP_OPEN - 1.0  # a grasp under way
+        if not closing:
+            if grip < GRIP_OPEN - 5:  # closed on nothing (or carried empty): open first
+                self._open(path)
+            if not at_grasp:
+                if not over:
+                    if tcp[2] < above[2] - 0.02 and xy_off > cfg.lift_clear_tol:
+                        lift = tcp + [0, 0, above[2] - tcp[2]]  # get clear of the cubes first
+                        self._move_to(path, lift, None, grip=GRIP_OPEN, stop=False)
+                    self._move_to(path, above, quat, grip=GRIP_OPEN)
+                self._descend(path, grasp, quat, above[2], GRIP_OPEN)
+            grip = GRIP_OPEN
+        self._jaw(path, GRIP_CLOSED, grip, cfg.close_hold_ticks)
+        self._move_to(path, grasp + [0, 0, cfg.carry_height - grasp[2]], quat)
 
     def _place(
         self,
-        plan: _Plan,
-        task: Task,
-        color: str,
+        path: JointPath,
+        goal: np.ndarray,
+        goal_yaw: float | None,
         cube: np.ndarray,
         tcp: np.ndarray,
         R: np.ndarray,
-        cubes: dict[str, np.ndarray],
     ) -> None:
+        """Carry the cube (squeezing) above `goal`, down, open, retreat."""
         cfg = self.config
-        plan.q = self._with_grip(plan.q, GRIP_CLOSED)  # keep squeezing while carrying
-        goal, goal_yaw = self._goal(task, color, cubes)
+        path.q = self._with_grip(path.q, GRIP_CLOSED)  # keep squeezing while carrying
         # Keep the cube where it is in the hand: the cube offset in the TCP frame.
         off_tcp = R.T @ (cube[:3] - tcp)  # (3,)
         cube_yaw = _yaw(cube[3:])
@@ -192,15 +253,21 @@ class ScriptedExpert:
         tcp_goal = goal - R_goal @ off_tcp
         carry = tcp_goal.copy()
         carry[2] = max(cfg.carry_height, tcp_goal[2] + 0.02)
-        if tcp[2] < carry[2] - 0.015 and np.linalg.norm(tcp[:2] - carry[:2]) > cfg.near_tol:
-            self._move_to(plan, tcp + [0, 0, carry[2] - tcp[2]], None)
-        if np.linalg.norm(tcp[:2] - carry[:2]) > cfg.near_tol:
-            self._move_to(plan, carry, quat)
-        if carry[2] - tcp_goal[2] > 0.005:
-            self._descend(plan, tcp_goal, quat)
-        plan.move(self._with_grip(plan.q, GRIP_OPEN), cfg.open_ticks)
-        plan.hold(4)
-        self._move_to(plan, tcp_goal + [0, 0, 0.05], None)
+        far = np.linalg.norm(tcp[:2] - carry[:2]) > cfg.near_tol
+        if tcp[2] < carry[2] - 0.015 and far:
+            self._move_to(path, tcp + [0, 0, carry[2] - tcp[2]], None, stop=False)
+        if far:
+            self._move_to(path, carry, quat)
+        # Release only once the TCP is where IK can take it (IK may stop short of tcp_goal).
+        arrived = False
+        if np.linalg.norm(tcp - tcp_goal) < 0.015:
+            reach, _ = self.ik.forward(self._solve(path.q, tcp_goal, quat))
+            arrived = bool(np.linalg.norm(tcp - reach) < cfg.pos_tol)
+        if not arrived:
+            self._descend(path, tcp_goal, quat, carry[2], None)
+            path.hold(cfg.settle_ticks)
+        path.q = self._with_grip(path.q, GRIP_STALL)  # open from where the jaw stalled
+        self._release(path, tcp_goal)
 
     def _goal(
         self, task: Task, color: str, cubes: dict[str, np.ndarray]
@@ -220,11 +287,9 @@ class ScriptedExpert:
         raise TypeError(f"the scripted expert cannot do task {task.spec}")
 
     # ---- helpers -----------------------------------------------------------------------------
-    def _holding(self, q: np.ndarray, tcp: np.ndarray, R: np.ndarray, cube_pos: np.ndarray) -> bool:
-        """Jaws stalled on a cube that sits between them."""
-        grip = sim_to_so100(q)[5]
-        in_hand = np.linalg.norm(R.T @ (cube_pos - tcp) - GRASP_IN_TCP) < 0.015
-        return bool(in_hand and 5.0 < grip < 30.0)
+    def _in_hand(self, tcp: np.ndarray, R: np.ndarray, cube_pos: np.ndarray) -> bool:
+        """The cube sits between the jaws, where a grasp puts it."""
+        return bool(np.linalg.norm(R.T @ (cube_pos - tcp) - GRASP_IN_TCP) < 0.015)
 
     def _grasp_yaw(
         self, pos: np.ndarray, cube_yaw: float, avoid: tuple[np.ndarray, ...] = ()
@@ -277,19 +342,33 @@ class ScriptedExpert:
         return r.q if r.pos_err < best.pos_err else best.q
 
     def _move_to(
-        self, plan: _Plan, pos: np.ndarray, quat: np.ndarray | None, grip: float | None = None
+        self,
+        path: JointPath,
+        pos: np.ndarray,
+        quat: np.ndarray | None,
+        grip: float | None = None,
+        stop: bool = True,
     ) -> None:
-        q = self._solve(plan.q, np.asarray(pos, dtype=np.float64), quat)
+        q = self._solve(path.q, np.asarray(pos, dtype=np.float64), quat)
         if grip is not None:
             q = self._with_grip(q, grip)
-        plan.move(q)
+        path.move(q, stop=stop)
 
-    def _descend(self, plan: _Plan, pos: np.ndarray, quat: np.ndarray) -> None:
-        """Straight down to `pos` through a midpoint (joint interpolation bows otherwise)."""
-        tcp, _ = self.ik.forward(plan.q)
-        mid = (tcp + pos) / 2
-        self._move_to(plan, mid, quat)
-        self._move_to(plan, pos, quat)
+    def _descend(
+        self,
+        path: JointPath,
+        pos: np.ndarray,
+        quat: np.ndarray,
+        top_z: float,
+        grip: float | None,
+    ) -> None:
+        """Straight down to `pos` from `top_z` [m], through a midpoint (joint interpolation
+        bows otherwise) that is dropped once the TCP is below it."""
+        tcp, _ = self.ik.forward(path.q)
+        mid = np.array([pos[0], pos[1], (top_z + pos[2]) / 2])
+        if tcp[2] > mid[2] + 0.005:
+            self._move_to(path, mid, quat, grip=grip, stop=False)
+        self._move_to(path, pos, quat, grip=grip)
 
 
 def _wrap(a: float) -> float:
@@ -304,6 +383,11 @@ def _bin_wall_overlap(xy: np.ndarray) -> float:
     if np.all(d < outer) and np.max(d) > BIN_INNER_HALF - 0.015:
         return 1.0
     return 0.0
+
+
+def _in_bin(xy: np.ndarray) -> bool:
+    """`xy` [m] lies within the bin's walls."""
+    return bool(np.all(np.abs(np.asarray(xy) - np.asarray(BIN_POS)) < BIN_INNER_HALF))
 
 
 def _yaw(quat: np.ndarray) -> float:

@@ -138,3 +138,26 @@ def test_expert_refuses_bad_instructions(env: TabletopEnv, expert: ScriptedExper
     with pytest.raises(InstructionError, match="no purple cube"):
         expert.infer(_observe(env, "put the purple cube in the bin"))
     assert expert.name == "scripted" and expert.cameras == () and expert.needs_cubes
+
+
+ASYNC_CASES = [
+    ("pick_place", ("red",), 0),
+    ("stack", ("red", "blue"), 1),
+    ("sort", (), 0),
+]
+
+
+@pytest.mark.parametrize(("name", "args", "seed"), ASYNC_CASES)
+def test_expert_succeeds_under_async_inference(
+    env: TabletopEnv, expert: ScriptedExpert, name: str, args: tuple[str, ...], seed: int
+) -> None:
+    """Replanned every 15 ticks from 9-tick-old states (g = 0.7, L = 0.3 s), the expert keeps
+    moving: no stall from plans that restart, and it finishes about as fast as synchronously
+    (sync execution time + one latency, with a margin)."""
+    from app.rollout import run_episode as rollout
+
+    task = make_task(name, *args)
+    sync = rollout(env, task, expert, seed=seed, latency_s=0.0, threshold=0.0)
+    r = rollout(env, task, expert, seed=seed, latency_s=0.3, threshold=0.7)
+    assert sync.success and r.success and r.idle_ticks == 0
+    assert r.time_s <= 1.1 * sync.time_s + 0.3
