@@ -16,7 +16,11 @@ from app.camera_feed import CameraFeed
 from app.drivers import JointTargetDriver
 from app.policy_panel import PolicyPanel
 from app.policy_runtime import PolicyRuntime
+from app.record_panel import RecordPanel
+from app.recorder import Recorder
 from app.sim_thread import Reset, SetPaused, SimEvent, SimThread
+from app.teleop import TeleopDriver
+from app.teleop_panel import TeleopPanel
 from app.viewer import SceneStreamer
 from policy.client import AsyncConfig
 from policy.expert import ScriptedExpert
@@ -68,6 +72,20 @@ class Playground:
             on_run=lambda: self.sim.set_driver(self.runtime.driver),
             notify=lambda level, text: self.notify(SimEvent(level, text)),
         )
+        say = lambda level, text: self.notify(SimEvent(level, text))  # noqa: E731
+        self.teleop = TeleopDriver(self.env.model)
+        self.teleop_panel = TeleopPanel(
+            self.server, self.sim, self.runtime, self.teleop, self.last_instruction, say
+        )
+        self.recorder = Recorder(self.sim, config.data_dir)
+        self.record_panel = RecordPanel(
+            self.server,
+            self.recorder,
+            self.streamer.meshes,
+            self.last_instruction,
+            on_start=lambda: setattr(self.cameras, "enabled", True),  # live preview
+            notify=say,
+        )
         self._build_views()
         self.cameras = CameraFeed(
             self.env.model,
@@ -97,11 +115,15 @@ class Playground:
         self.streamer.start()
         self.cameras.start()
         self.panel.start()
+        self.teleop_panel.start()
+        self.record_panel.start_thread()
         self._status_thread.start()
 
     def stop(self) -> None:
         self._stop.set()
         self.panel.stop()
+        self.teleop_panel.stop()
+        self.record_panel.stop_thread()
         self.runtime.close()
         self.cameras.stop()
         self.streamer.stop()
@@ -164,6 +186,10 @@ class Playground:
 
         return cb
 
+    def last_instruction(self) -> str:
+        """The instruction last run (or the one typed in the instruction box)."""
+        return self.runtime.status().instruction or self.panel.text.value
+
     def take_over(self) -> None:
         """Manual control from now: the policy run stops, the arm holds where it is."""
         if self.sim.driver is not self.joints:
@@ -191,7 +217,9 @@ class Playground:
         s = self.sim.stats()
         n = len(self.server.get_clients())
         state = "paused" if s.paused else "running"
-        driver = "policy" if self.sim.driver is self.runtime.driver else "manual"
+        driver = {id(self.runtime.driver): "policy", id(self.teleop): "teleop"}.get(
+            id(self.sim.driver), "manual"
+        )
         return (
             f"**sim** {s.sim_time:6.1f} s · **real-time factor** {s.rtf:4.2f} · "
             f"**late ticks** {s.late_ticks} / {s.ticks} · **browsers** {n} · "

@@ -172,6 +172,14 @@ class ThreadWorker:
         self.close()
 
     def _run(self) -> None:
+        try:
+            self._serve()
+        finally:  # a prepare hook's GL context must be freed on the thread that made it
+            close = getattr(self._prepare, "close", None)
+            if callable(close):
+                close()
+
+    def _serve(self) -> None:
         while True:
             with self._cv:
                 while self._next is None and not self._closed:

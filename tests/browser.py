@@ -98,3 +98,42 @@ def node_visible(page, name: str) -> bool:
             name,
         )
     )
+
+
+def project_to_screen(page, xyz) -> tuple[float, float] | None:
+    """Page pixel coordinates of the world point `xyz` [m] through the client's three.js camera
+    (None before the canvas exists)."""
+    return page.evaluate(
+        """(p) => {
+            const m = window.__viserMutable;
+            const canvas = m?.canvas, cam = m?.camera, root = m?.nodeRefFromName?.[''];
+            if (!canvas || !cam || !root) return null;
+            cam.updateMatrixWorld();
+            const v = root.position.clone().set(p[0], p[1], p[2]).project(cam);  // NDC
+            const r = canvas.getBoundingClientRect();
+            return [r.left + (v.x + 1) / 2 * r.width, r.top + (1 - v.y) / 2 * r.height];
+        }""",
+        list(map(float, xyz)),
+    )
+
+
+def mesh_centers(page, name: str) -> list[list[float]]:
+    """World centres [m] of the bounding boxes of every mesh under the scene node `name` (e.g.
+    the handles of a transform gizmo), visible or not."""
+    return page.evaluate(
+        """(name) => {
+            const obj = window.__viserMutable?.nodeRefFromName?.[name];
+            if (!obj) return [];
+            obj.updateWorldMatrix(true, true);
+            const out = [];
+            obj.traverse((c) => {
+                if (!c.isMesh || !c.geometry) return;
+                c.geometry.computeBoundingBox();
+                const v = c.geometry.boundingBox.getCenter(c.position.clone());
+                v.applyMatrix4(c.matrixWorld);
+                out.push([v.x, v.y, v.z]);
+            });
+            return out;
+        }""",
+        name,
+    )
