@@ -14,6 +14,7 @@ import viser
 from app import web_assets
 from app.camera_feed import CameraFeed
 from app.drivers import JointTargetDriver
+from app.policies import load_policy
 from app.policy_panel import PolicyPanel
 from app.policy_runtime import PolicyRuntime
 from app.record_panel import RecordPanel
@@ -23,7 +24,6 @@ from app.teleop import TeleopDriver
 from app.teleop_panel import TeleopPanel
 from app.viewer import SceneStreamer
 from policy.client import AsyncConfig
-from policy.expert import ScriptedExpert
 from scenes.env import TabletopEnv
 from scenes.so100 import MOTOR_NAMES, so100_limits
 
@@ -38,6 +38,9 @@ class ServeConfig:
     port: int = 8080
     data_dir: Path = Path("data")
     seed: int = 0
+    policy: str = "scripted"  # scripted | tiny | checkpoint path | Hub id
+    policy_server: str | None = None  # HOST:PORT of lerobot's policy server
+    trust_policy_server: bool = False
     camera_hz: float = 4.0  # [Hz] UI camera feed rate
     verbose: bool = False  # viser's own logging
 
@@ -49,6 +52,12 @@ class Playground:
         self.config = config
         self.env = TabletopEnv()
         self.env.reset(config.seed)
+        policy = load_policy(
+            config.policy,
+            self.env.model,
+            policy_server=config.policy_server,
+            trust_policy_server=config.trust_policy_server,
+        )
         self._seed = config.seed
         self.sim = SimThread(self.env, on_event=self.notify)
         self.joints = JointTargetDriver()
@@ -63,7 +72,7 @@ class Playground:
         cam.up = (0.0, 0.0, 1.0)
         cam.near = 0.01
         self.streamer = SceneStreamer(self.server, self.env.model, self.sim)
-        self.runtime = PolicyRuntime(self.env.model, ScriptedExpert(self.env.model), AsyncConfig())
+        self.runtime = PolicyRuntime(self.env.model, policy, AsyncConfig())
         self._build_header()
         self.panel = PolicyPanel(
             self.server,

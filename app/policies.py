@@ -1,7 +1,10 @@
-"""Policies by name, for the CLI and the UI: `load_policy(name, model)` returns a `Policy`.
+"""Policies by name, for the CLI and the UI: `load_policy(spec, model)` returns a `Policy`.
 
-Only the built-in scripted expert for now. Learned policies (a checkpoint PATH or a Hub ID)
-arrive with the SmolVLA backend, as more branches of `load_policy`.
+`spec` is `scripted` (the built-in IK expert), `tiny` (a tiny SmolVLA built offline with random
+weights, for classrooms without weights), a local checkpoint directory (lerobot's
+`pretrained_model` layout, or a training run's output directory), or a Hugging Face Hub id such
+as `lerobot/smolvla_base` (online users only). With `policy_server="HOST:PORT"`, the checkpoint
+is loaded and run by lerobot's own async policy server instead of in this process.
 """
 
 from __future__ import annotations
@@ -13,20 +16,47 @@ import mujoco
 from app.errors import CliError
 from policy.types import Policy
 
-#: Names `load_policy` knows, with what each is.
-BUILTIN: Final = {"scripted": "the scripted IK expert (privileged: reads the cube poses)"}
+#: Names `load_policy` knows besides paths and Hub ids.
+BUILTIN: Final = {
+    "scripted": "the scripted IK expert (privileged: reads the cube poses)",
+    "tiny": "a tiny SmolVLA built offline with random weights (for trying the loop)",
+}
 
 
-def load_policy(name: str, model: mujoco.MjModel) -> Policy:
-    """The policy called `name`, for the scene `model`; `CliError` says what is available."""
-    if name == "scripted":
+def load_policy(
+    spec: str,
+    model: mujoco.MjModel,
+    *,
+    policy_server: str | None = None,
+    trust_policy_server: bool = False,
+) -> Policy:
+    """The policy `spec` for the scene `model`; `CliError` says what went wrong."""
+    if policy_server is not None:
+        if spec in BUILTIN:
+            raise CliError(
+                f"--policy-server runs a lerobot checkpoint; give --policy PATH or a Hub id, "
+                f"not {spec!r}"
+            )
+        from policy.lerobot_remote import LeRobotRemotePolicy
+
+        try:
+            return LeRobotRemotePolicy(policy_server, spec, trusted=trust_policy_server)
+        except (ValueError, ConnectionError, RuntimeError) as e:
+            raise CliError(str(e)) from None
+    if spec == "scripted":
         from policy.expert import ScriptedExpert
 
         return ScriptedExpert(model)
-    raise CliError(
-        f"unknown policy {name!r}: only the built-in 'scripted' expert is available for now; "
-        "learned policies (a checkpoint PATH or a Hub ID) come with the SmolVLA backend"
-    )
+    from policy.checkpoint import CheckpointError, CheckpointMismatch
+    from policy.smolvla_backend import load_policy_spec
+
+    try:
+        return load_policy_spec(spec, model)
+    except (CheckpointError, CheckpointMismatch) as e:
+        raise CliError(f"cannot use policy {spec!r}: {e}") from None
+    except Exception as e:  # hub / file errors come in many types; report them, don't hide
+        hint = " (offline? Hub ids need the internet)" if "/" in spec else ""
+        raise CliError(f"cannot load policy {spec!r}{hint}: {type(e).__name__}: {e}") from None
 
 
 __all__ = ["BUILTIN", "load_policy"]

@@ -19,6 +19,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--port", type=int, default=8080, help="port (default 8080)")
     p.add_argument("--data-dir", type=Path, default=Path("data"), help="datasets, checkpoints")
     p.add_argument("--seed", type=int, default=0, help="seed of the first scene")
+    p.add_argument(
+        "--policy", default="scripted", help="scripted (default) | tiny | checkpoint PATH | Hub id"
+    )
+    p.add_argument(
+        "--policy-server", metavar="HOST:PORT", help="run --policy on lerobot's policy server"
+    )
+    p.add_argument(
+        "--trust-policy-server",
+        action="store_true",
+        help="allow a non-loopback policy server (its pickles can run code here)",
+    )
     p.set_defaults(func=run)
 
 
@@ -51,7 +62,15 @@ def run(args: argparse.Namespace) -> int:
     from app.playground import Playground, ServeConfig  # heavy imports after arg checks
 
     app = Playground(
-        ServeConfig(host=args.host, port=args.port, data_dir=args.data_dir, seed=args.seed)
+        ServeConfig(
+            host=args.host,
+            port=args.port,
+            data_dir=args.data_dir,
+            seed=args.seed,
+            policy=args.policy,
+            policy_server=args.policy_server,
+            trust_policy_server=args.trust_policy_server,
+        )
     )
     if busy and app.port != args.port:
         print(f"port {args.port} is busy; serving on port {app.port} instead", flush=True)

@@ -137,3 +137,10 @@ def mesh_centers(page, name: str) -> list[list[float]]:
         }""",
         name,
     )
+
+
+def gui_slider(page, label: str):
+    """The slider thumb of the viser GUI slider labelled `label`."""
+    label_el = page.locator("label").filter(has_text=label).first
+    row = label_el.locator("xpath=ancestor::div[contains(@class, 'mantine-Flex-root')][1]")
+    return row.get_by_role("slider").first

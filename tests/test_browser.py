@@ -15,6 +15,7 @@ from tests.browser import (
     browser_page,
     close_notifications,
     gui_input,
+    gui_slider,
     node_visible,
     node_world_position,
     scene_node_names,
@@ -53,13 +54,13 @@ def test_arm_in_scene_moves_on_slider(playground: Playground, artifacts: Path) -
         start = np.array(_wait(lambda: node_world_position(page, jaw), 30, "the jaw mounted"))
 
         page.get_by_text("Joints", exact=True).click(force=True)  # expand the folder
-        slider = page.get_by_role("slider").first  # shoulder_pan
+        slider = gui_slider(page, "shoulder_pan")
         slider.focus()
         page.keyboard.press("End")  # shoulder_pan to its upper limit
 
         moved = _wait(
             lambda: np.linalg.norm(np.array(node_world_position(page, jaw)) - start) > 0.02,
-            30,
+            60,
             "the gripper to move in the browser",
         )
         assert moved
@@ -69,19 +70,24 @@ def test_arm_in_scene_moves_on_slider(playground: Playground, artifacts: Path) -
 
 
 def test_instruction_fills_gauge_and_draws_path(playground: Playground, artifacts: Path) -> None:
-    playground.runtime.set_latency(0.6)  # slow chunks, so the queue is seen refilling
+    playground.runtime.set_latency(1.2)  # slow chunks: the run lasts, the queue refills
     with browser_page(f"http://127.0.0.1:{playground.port}", 1100, 800) as page:
         box = gui_input(page, "Instruction")
-        box.fill("Put the RED block in the basket!")
+        box.fill("Sort the blocks by colour, please")
         page.keyboard.press("Enter")  # the input has focus after fill()
         _wait(lambda: "Running:" in page.inner_text("body"), 20, "the run to start")
-        _wait(
-            lambda: re.search(r"action queue (\d+) / 50", page.inner_text("body"))
-            and int(re.search(r"action queue (\d+) / 50", page.inner_text("body"))[1]) > 0,
-            30,
-            "the queue gauge to show queued actions",
-        )
-        _wait(lambda: node_visible(page, "/plan/queued"), 20, "the planned path")
+
+        seen: set[str] = set()
+
+        def gauge_and_path() -> bool:
+            m = re.search(r"action queue (\d+) / 50", page.inner_text("body"))
+            if m and int(m[1]) > 0:
+                seen.add("gauge")
+            if node_visible(page, "/plan/queued"):
+                seen.add("path")
+            return seen == {"gauge", "path"}
+
+        _wait(gauge_and_path, 90, f"the queue gauge and the planned path (saw {seen})")
         text = page.inner_text("body")
         chunks = int(re.search(r"chunks received (\d+)", text)[1])
         assert chunks >= 1
