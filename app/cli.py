@@ -11,7 +11,7 @@ import sys
 from app.errors import CliError
 
 #: Subcommand modules, in the order `--help` lists them.
-COMMANDS = ("app.serve", "app.evaluate", "app.demos")
+COMMANDS = ("app.serve", "app.evaluate", "app.demos", "app.finetune_cli")
 
 
 def build_parser() -> argparse.ArgumentParser:

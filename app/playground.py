@@ -14,6 +14,7 @@ import viser
 from app import web_assets
 from app.camera_feed import CameraFeed
 from app.drivers import JointTargetDriver
+from app.finetune_panel import FinetunePanel
 from app.policies import load_policy
 from app.policy_panel import PolicyPanel
 from app.policy_runtime import PolicyRuntime
@@ -95,6 +96,7 @@ class Playground:
             on_start=lambda: setattr(self.cameras, "enabled", True),  # live preview
             notify=say,
         )
+        self.finetune_panel = FinetunePanel(self.server, self.runtime, config.data_dir, say)
         self._build_views()
         self.cameras = CameraFeed(
             self.env.model,
@@ -130,6 +132,9 @@ class Playground:
 
     def stop(self) -> None:
         self._stop.set()
+        job = self.finetune_panel.job
+        if job is not None and job.progress().state == "running":
+            job.cancel()  # never leave a training subprocess behind
         self.panel.stop()
         self.teleop_panel.stop()
         self.record_panel.stop_thread()

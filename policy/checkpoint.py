@@ -1,0 +1,173 @@
+"""Finding and vetting a lerobot SmolVLA checkpoint before its weights are loaded.
+
+A checkpoint is lerobot's `pretrained_model` layout (`config.json`, `model.safetensors`,
+`policy_preprocessor.json`, `policy_postprocessor.json` + their `.safetensors` state). A user may
+name the training run dir `OUT`, `OUT/checkpoints/last/pretrained_model`, or the
+`pretrained_model` dir itself; `resolve_checkpoint` accepts all three.
+
+`check_features` compares the checkpoint's declared features with this scene (state [6] and
+action [6] in SO-100 units, cameras `top` / `wrist`) and returns which checkpoint image key each
+scene camera feeds: our own checkpoints use `observation.images.top/wrist`, `smolvla_base`-style
+ones `observation.images.camera1` (top) / `camera2` (wrist).
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+from typing import Any, Final
+
+from policy.features import ACTION, CAMERAS, IMAGE_PREFIX, STATE, image_key
+
+#: Files a `pretrained_model` dir must hold.
+REQUIRED_FILES: Final = ("config.json", "model.safetensors")
+#: smolvla_base's camera names for the scene cameras (camera3 = side, unused here).
+BASE_CAMERA_ALIASES: Final = {"top": "camera1", "wrist": "camera2"}
+HUB_ID: Final = re.compile(r"[A-Za-z0-9][\w.-]*/[\w.-]+")
+
+
+class CheckpointError(ValueError):
+    """A checkpoint directory that is missing, incomplete or unreadable."""
+
+
+class CheckpointMismatch(ValueError):
+    """A well-formed checkpoint whose features or normalization stats do not fit this scene."""
+
+
+def is_hub_id(spec: str) -> bool:
+    """`owner/name` that is not an existing or explicit local path."""
+    return (
+        HUB_ID.fullmatch(spec) is not None
+        and not spec.startswith((".", "/", "~"))
+        and not Path(spec).expanduser().exists()
+    )
+
+
+def resolve_checkpoint(path: str | Path) -> Path:
+    """The `pretrained_model` dir for a run dir, a `.../pretrained_model` dir or a checkpoint
+    step dir; `CheckpointError` names what is missing."""
+    p = Path(path).expanduser()
+    if not p.exists():
+        raise CheckpointError(f"checkpoint {p} does not exist")
+    if not p.is_dir():
+        raise CheckpointError(f"checkpoint {p} is a file; give its directory")
+    candidates = (
+        p,
+        p / "pretrained_model",
+        p / "checkpoints" / "last" / "pretrained_model",
+    )
+    for c in candidates:
+        if (c / "config.json").is_file():
+            break
+    else:
+        step_dirs = sorted((p / "checkpoints").glob("*/pretrained_model"))
+        hint = f"; found {[str(s) for s in step_dirs]}" if step_dirs else ""
+        raise CheckpointError(
+            f"{p} is not a lerobot checkpoint: no config.json in it, in pretrained_model/ or in "
+            f"checkpoints/last/pretrained_model/{hint}"
+        )
+    missing = [f for f in REQUIRED_FILES if not (c / f).is_file()]
+    if missing:
+        raise CheckpointError(f"checkpoint {c} is incomplete: missing {', '.join(missing)}")
+    return c
+
+
+def read_config(ckpt: Path) -> dict[str, Any]:
+    """`config.json` of a `pretrained_model` dir as a dict; `CheckpointError` if it is bad."""
+    f = ckpt / "config.json"
+    try:
+        cfg = json.loads(f.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"{f} is not valid JSON: {e}") from e
+    if not isinstance(cfg, dict):
+        raise CheckpointError(f"{f} holds a {type(cfg).__name__}, not a JSON object")
+    if cfg.get("type") != "smolvla":
+        raise CheckpointMismatch(
+            f"{ckpt} is a {cfg.get('type')!r} policy; this backend loads 'smolvla' checkpoints"
+        )
+    for key in ("input_features", "output_features"):
+        if not isinstance(cfg.get(key), dict):
+            raise CheckpointError(f"{f} lacks a '{key}' object")
+    return cfg
+
+
+def _shape(feature: Any, key: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(d) for d in feature["shape"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(f"feature {key!r} has no readable shape: {feature!r}") from e
+
+
+def check_features(cfg: dict[str, Any], scene_cameras: tuple[str, ...] = CAMERAS) -> dict[str, str]:
+    """Scene camera -> checkpoint image key, after checking state [6] and action [6].
+
+    Raises `CheckpointMismatch` naming the feature that does not fit.
+    """
+    inputs: dict[str, Any] = cfg["input_features"]
+    outputs: dict[str, Any] = cfg["output_features"]
+    if STATE not in inputs:
+        raise CheckpointMismatch(
+            f"checkpoint has no '{STATE}' input (it has {sorted(inputs)}); the scene gives the "
+            "6 SO-100 joints"
+        )
+    if (s := _shape(inputs[STATE], STATE)) != (6,):
+        raise CheckpointMismatch(
+            f"checkpoint state dim is {s}, the SO-100 scene has (6,) (5 joints [deg] + gripper)"
+        )
+    if ACTION not in outputs:
+        raise CheckpointMismatch(f"checkpoint has no '{ACTION}' output (it has {sorted(outputs)})")
+    if (a := _shape(outputs[ACTION], ACTION)) != (6,):
+        raise CheckpointMismatch(
+            f"checkpoint action dim is {a}, the SO-100 scene takes (6,) joint targets"
+        )
+    images = [k for k, v in inputs.items() if isinstance(v, dict) and v.get("type") == "VISUAL"]
+    mapping: dict[str, str] = {}
+    for cam in scene_cameras:
+        for key in (image_key(cam), IMAGE_PREFIX + BASE_CAMERA_ALIASES.get(cam, cam)):
+            if key in images:
+                mapping[cam] = key
+                break
+    if not mapping:
+        raise CheckpointMismatch(
+            f"no scene camera ({', '.join(scene_cameras)}) maps to the checkpoint's image inputs "
+            f"{images}; expected {[image_key(c) for c in scene_cameras]} or "
+            f"{[IMAGE_PREFIX + BASE_CAMERA_ALIASES[c] for c in BASE_CAMERA_ALIASES]}"
+        )
+    return mapping
+
+
+def check_stats(stats: dict[str, dict[str, Any]] | None, where: str) -> None:
+    """Normalization stats must cover `observation.state` and `action` with (6,) mean/std.
+
+    Stats keyed for other features (lerobot#1763) would make lerobot skip normalization
+    silently; this makes that loud. Raises `CheckpointMismatch`.
+    """
+    stats = stats or {}
+    for key in (STATE, ACTION):
+        if key not in stats:
+            raise CheckpointMismatch(
+                f"{where} has no normalization stats for '{key}' (stats are keyed "
+                f"{sorted(stats) or 'for nothing'}); finetune on your own dataset so its stats "
+                "are stored with the checkpoint"
+            )
+        for stat in ("mean", "std"):
+            value = stats[key].get(stat)
+            if value is None:
+                raise CheckpointMismatch(f"{where}: stats for '{key}' lack '{stat}'")
+            if tuple(value.shape) != (6,):
+                raise CheckpointMismatch(
+                    f"{where}: '{key}' {stat} has shape {tuple(value.shape)}, expected (6,)"
+                )
+
+
+__all__ = [
+    "BASE_CAMERA_ALIASES",
+    "CheckpointError",
+    "CheckpointMismatch",
+    "check_features",
+    "check_stats",
+    "is_hub_id",
+    "read_config",
+    "resolve_checkpoint",
+]

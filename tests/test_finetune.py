@@ -1,0 +1,125 @@
+"""Finetuning through `FinetuneJob` (lerobot-train in a subprocess, offline, tiny SmolVLA):
+it trains and the checkpoint loads; no episodes, a busy lock and Cancel behave as users expect."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from policy.finetune import (
+    FinetuneBusy,
+    FinetuneJob,
+    FinetuneRequest,
+    NoEpisodesError,
+    finetune_running,
+    parse_step,
+)
+from policy.finetune_data import complete_checkpoints
+from tests.test_train_offline import synthetic_images, write_dataset
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp("cache")
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return write_dataset(tmp_path_factory.mktemp("data"), "two_eps", episodes=2, ticks=8)
+
+
+def _request(datasets: tuple[Path, ...], out: Path, cache: Path, **kw) -> FinetuneRequest:
+    args = {"policy": "tiny", "steps": 5, "batch_size": 2, "out_dir": out, "cache_dir": cache}
+    return FinetuneRequest(datasets=datasets, **{**args, **kw})
+
+
+def test_parse_step_reads_lerobot_metrics_lines() -> None:
+    line = "INFO 2026 ot_train.py:641 step:7 smpl:14 ep:1 epch:0.5 loss:0.123 grdn:6.1 lr:9e-05"
+    assert parse_step(line) == (7, 0.123)
+    assert parse_step("step:2K smpl:4K ep:3 epch:1.00 loss:1.5e-02 grdn:1") == (2000, 0.015)
+    assert parse_step("INFO Creating dataset") is None
+
+
+def test_no_episodes_is_refused_before_starting(tmp_path: Path, cache: Path) -> None:
+    empty = tmp_path / "empty"
+    (empty / "meta").mkdir(parents=True)
+    info = {"total_episodes": 0, "total_frames": 0, "fps": 30, "features": {}}
+    (empty / "meta" / "info.json").write_text(json.dumps(info))
+    lock = tmp_path / "lock"
+    for datasets, message in [
+        ((), "no dataset given"),
+        ((tmp_path / "missing",), "no dataset at"),
+        ((empty,), "has no episodes"),
+    ]:
+        job = FinetuneJob(_request(datasets, tmp_path / "out", cache), lock_path=lock)
+        with pytest.raises(NoEpisodesError, match=message):
+            job.start()
+    assert not (tmp_path / "out").exists() and finetune_running(lock) is None
+
+
+def test_cli_refuses_no_episodes(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    from app.cli import main
+
+    code = main(["finetune", "--dataset", str(tmp_path / "nope"), "--out", str(tmp_path / "o")])
+    assert code == 2 and "record some demos first" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_finetune_five_steps_and_the_checkpoint_loads(
+    dataset: Path, cache: Path, tmp_path: Path
+) -> None:
+    from lerobot.policies.smolvla import SmolVLAPolicy
+
+    from policy.smolvla_backend import SmolVLABackend
+    from policy.types import Observation
+
+    out = tmp_path / "run"
+    job = FinetuneJob(_request((dataset,), out, cache), lock_path=tmp_path / "lock")
+    job.start()
+    p = job.wait(600)
+    assert p.state == "done", f"{p.error}\n" + "\n".join(p.log_tail)
+    assert p.step == 5 and [s for s, _ in p.loss] == [1, 2, 3, 4, 5] and p.eta_s == 0.0
+    assert all(np.isfinite(loss) for _, loss in p.loss)
+    assert p.checkpoint == out / "checkpoints" / "last" / "pretrained_model"
+    policy = SmolVLAPolicy.from_pretrained(p.checkpoint)
+    assert policy.config.input_features.keys() >= {
+        "observation.images.top",
+        "observation.images.wrist",
+    }
+    backend = SmolVLABackend.load(out)  # the run dir is enough
+    state = np.array([1.0, -1.0, 2.0, 0.0, 5.0, 50.0])
+    chunk = backend.infer(Observation(0, state, "move the arm 0", synthetic_images(0)))
+    assert chunk.actions.shape == (50, 6)
+    assert finetune_running(tmp_path / "lock") is None
+
+
+@pytest.mark.slow
+def test_cancel_keeps_checkpoints_and_a_second_finetune_is_refused(
+    dataset: Path, cache: Path, tmp_path: Path
+) -> None:
+    from policy.smolvla_backend import SmolVLABackend
+
+    lock, out = tmp_path / "lock", tmp_path / "long"
+    job = FinetuneJob(
+        _request((dataset,), out, cache, steps=100_000, save_freq=3, batch_size=1), lock_path=lock
+    )
+    job.start()
+    second = FinetuneJob(_request((dataset,), tmp_path / "other", cache), lock_path=lock)
+    with pytest.raises(FinetuneBusy, match="already running"):
+        second.start()
+    deadline = time.monotonic() + 600
+    while not complete_checkpoints(out) and time.monotonic() < deadline:
+        assert not job.progress().finished, job.progress().log_tail
+        time.sleep(0.5)
+    assert complete_checkpoints(out), "no checkpoint within 600 s"
+    p = job.cancel()
+    assert p.state == "cancelled" and 3 <= p.step < 100_000
+    kept = complete_checkpoints(out)
+    assert kept and p.checkpoint is not None
+    for ckpt in (kept[0], p.checkpoint):
+        assert SmolVLABackend.load(ckpt).chunk_size == 50
+    assert finetune_running(lock) is None and not (tmp_path / "other").exists()

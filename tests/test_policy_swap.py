@@ -1,0 +1,67 @@
+"""A SmolVLA checkpoint hot-swapped into a running policy runtime drives the arm from an
+instruction through the async queue; the catalogue lists checkpoints by label only."""
+
+from __future__ import annotations
+
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+
+from app.policy_catalog import find_checkpoints, policy_choices, quick_eval
+from app.policy_runtime import PolicyRuntime
+from policy.client import AsyncConfig
+from policy.expert import ScriptedExpert
+from policy.smolvla_backend import SmolVLABackend
+from policy.smolvla_offline import build_random_pretrained
+from scenes.env import TabletopEnv
+
+
+def test_hot_swap_runs_an_instruction_through_the_queue(tmp_path: Path) -> None:
+    ckpt = build_random_pretrained(tmp_path / "pm", "tiny", cache_dir=tmp_path)
+    env = TabletopEnv()
+    env.reset(0)
+    runtime = PolicyRuntime(env.model, ScriptedExpert(env.model), AsyncConfig())
+    try:
+        runtime.run("put the red cube in the bin")
+        for _ in range(3):  # the scripted expert is running
+            env.step(runtime.driver.next_target(env))
+        runtime.swap_policy(SmolVLABackend.load(ckpt, name="tiny-test"))
+        assert runtime.policy.name == "tiny-test" and runtime.status().state != "running"
+        runtime.run("wave at the camera")  # free text is fine for a learned policy
+        start = env.joints().copy()
+        deadline, moved = time.monotonic() + 300, 0
+        while moved < 5 and time.monotonic() < deadline:
+            target = runtime.driver.next_target(env)
+            moved += target is not None
+            env.step(target)
+            if target is None:
+                time.sleep(0.02)  # wait for the worker's chunk
+        status = runtime.status()
+        assert moved == 5, status
+        assert status.error is None and status.chunks_received >= 1
+        assert not np.allclose(env.joints(), start)
+    finally:
+        runtime.close()
+
+
+def test_catalogue_lists_checkpoints_by_label(tmp_path: Path) -> None:
+    data = tmp_path / "data"
+    pm = data / "runs" / "r1" / "checkpoints" / "000002" / "pretrained_model"
+    pm.mkdir(parents=True)
+    for f in ("config.json", "model.safetensors"):
+        (pm / f).write_text("{}")
+    (pm.parent.parent / "last").symlink_to("000002")
+    assert find_checkpoints(data) == {"runs/r1": data / "runs" / "r1"}
+    choices = policy_choices(data)
+    assert list(choices)[:2] == ["scripted (expert)", "tiny (random SmolVLA)"]
+    assert choices["checkpoint: runs/r1"] == str(data / "runs" / "r1")
+    shutil.rmtree(data / "runs")
+    assert find_checkpoints(data) == {}
+
+
+def test_quick_eval_of_the_expert() -> None:
+    r = quick_eval("scripted", "put the red cube in the bin", episodes=1, seed=0)
+    assert r.episodes == 1 and r.task.startswith("pick_place")
+    assert r.success_rate in (0.0, 1.0)

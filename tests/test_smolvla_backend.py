@@ -1,0 +1,149 @@
+"""The SmolVLA backend: a tiny offline checkpoint predicts SO-100 chunks; checkpoints that do not
+fit the scene, or are malformed, are refused with a message naming the problem."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from policy.checkpoint import CheckpointError, CheckpointMismatch, resolve_checkpoint
+from policy.smolvla_backend import SmolVLABackend, load_policy_spec
+from policy.smolvla_offline import build_random_pretrained
+from policy.types import Observation
+from scenes.so100 import so100_limits
+from tests.test_train_offline import synthetic_images
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp("cache")
+
+
+@pytest.fixture(scope="module")
+def tiny_ckpt(cache: Path) -> Path:
+    return build_random_pretrained(cache / "pm", "tiny", cache_dir=cache)
+
+
+def _obs(t: int = 0) -> Observation:
+    state = np.array([0.0, 10.0, -20.0, 5.0, 0.0, 30.0])  # SO-100 units
+    return Observation(t, state, "put the red cube in the bin", synthetic_images(t))
+
+
+def _edited(src: Path, dst: Path, edit) -> Path:
+    shutil.copytree(src, dst)
+    cfg = json.loads((dst / "config.json").read_text())
+    edit(cfg)
+    (dst / "config.json").write_text(json.dumps(cfg))
+    return dst
+
+
+def test_tiny_predicts_a_chunk_in_so100_units(tiny_ckpt: Path) -> None:
+    policy = SmolVLABackend.load(tiny_ckpt)
+    assert policy.cameras == ("top", "wrist") and not policy.needs_cubes
+    assert policy.camera_keys == {
+        "top": "observation.images.top",
+        "wrist": "observation.images.wrist",
+    }
+    chunk = policy.infer(_obs(7))
+    lim = so100_limits()
+    assert chunk.actions.shape == (policy.chunk_size, 6) == (50, 6)
+    assert chunk.start_timestep == 7 and chunk.instruction == "put the red cube in the bin"
+    assert np.all(chunk.actions >= lim[:, 0]) and np.all(chunk.actions <= lim[:, 1])
+    assert np.ptp(chunk.actions, axis=0).max() > 0  # a real, varying prediction
+    assert {"vision", "total"} <= set(chunk.timings)
+    assert 0 < chunk.timings["vision"] < chunk.timings["total"]
+    policy.reset()
+
+
+def test_load_policy_spec_tiny_and_scripted(cache: Path) -> None:
+    from scenes.env import TabletopEnv
+
+    model = TabletopEnv().model
+    tiny = load_policy_spec("tiny", model, cache_dir=cache)
+    assert tiny.name == "tiny" and tiny.chunk_size == 50
+    assert load_policy_spec("scripted", model).needs_cubes
+
+
+def test_smolvla_base_camera_keys_are_mapped(cache: Path, tmp_path: Path) -> None:
+    ckpt = build_random_pretrained(
+        tmp_path / "base", "tiny", cache_dir=cache, cameras=("camera1", "camera2")
+    )
+    policy = SmolVLABackend.load(ckpt)
+    assert policy.camera_keys == {
+        "top": "observation.images.camera1",
+        "wrist": "observation.images.camera2",
+    }
+    assert policy.infer(_obs()).actions.shape == (50, 6)
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (lambda c: c["input_features"]["observation.state"].update(shape=[7]), "state dim"),
+        (lambda c: c["output_features"]["action"].update(shape=[14]), "action dim"),
+        (lambda c: c["input_features"].pop("observation.state"), "no 'observation.state'"),
+        (
+            lambda c: c.update(
+                input_features={
+                    "observation.state": {"type": "STATE", "shape": [6]},
+                    "observation.images.side": {"type": "VISUAL", "shape": [3, 256, 256]},
+                }
+            ),
+            "no scene camera",
+        ),
+        (lambda c: c.update(type="act"), "'act' policy"),
+    ],
+)
+def test_mismatched_features_are_refused(tiny_ckpt: Path, tmp_path: Path, edit, message) -> None:
+    bad = _edited(tiny_ckpt, tmp_path / "bad", edit)
+    with pytest.raises(CheckpointMismatch, match=message):
+        SmolVLABackend.load(bad)
+
+
+def test_stats_keyed_for_other_features_are_refused(cache: Path, tmp_path: Path) -> None:
+    """lerobot#1763: stats for someone else's features would skip normalization silently."""
+    other = {
+        "observation.joints": {"mean": np.zeros(6, np.float32), "std": np.ones(6, np.float32)},
+        "actions": {"mean": np.zeros(6, np.float32), "std": np.ones(6, np.float32)},
+    }
+    ckpt = build_random_pretrained(tmp_path / "o", "tiny", dataset_stats=other, cache_dir=cache)
+    with pytest.raises(CheckpointMismatch, match="no normalization stats for 'observation.state'"):
+        SmolVLABackend.load(ckpt)
+
+
+def test_malformed_checkpoints_are_refused(tiny_ckpt: Path, tmp_path: Path) -> None:
+    with pytest.raises(CheckpointError, match="does not exist"):
+        SmolVLABackend.load(tmp_path / "nowhere")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(CheckpointError, match="no config.json"):
+        SmolVLABackend.load(tmp_path / "empty")
+    no_weights = tmp_path / "no_weights"
+    shutil.copytree(tiny_ckpt, no_weights)
+    (no_weights / "model.safetensors").unlink()
+    with pytest.raises(CheckpointError, match="missing model.safetensors"):
+        SmolVLABackend.load(no_weights)
+    bad_json = tmp_path / "bad_json"
+    shutil.copytree(tiny_ckpt, bad_json)
+    (bad_json / "config.json").write_text("{not json")
+    with pytest.raises(CheckpointError, match="not valid JSON"):
+        SmolVLABackend.load(bad_json)
+    no_proc = tmp_path / "no_proc"
+    shutil.copytree(tiny_ckpt, no_proc)
+    (no_proc / "policy_preprocessor.json").unlink()
+    with pytest.raises(CheckpointError, match="lacks policy_preprocessor.json"):
+        SmolVLABackend.load(no_proc)
+
+
+def test_run_dir_layouts_resolve(tiny_ckpt: Path, tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    pm = run / "checkpoints" / "000005" / "pretrained_model"
+    shutil.copytree(tiny_ckpt, pm)
+    (run / "checkpoints" / "last").symlink_to("000005")
+    last = run / "checkpoints" / "last" / "pretrained_model"
+    assert resolve_checkpoint(run) == last
+    assert resolve_checkpoint(last) == last
+    assert resolve_checkpoint(pm.parent) == pm
