@@ -6,7 +6,7 @@ every use of them is in this one module.
 
 from __future__ import annotations
 
-import contextlib
+import contextlib  # noqa: F401
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -77,9 +77,13 @@ def node_world_position(page, name: str) -> list[float] | None:
 
 def close_notifications(page) -> None:
     """Close notices such as 'Software WebGL rendering detected' before a screenshot."""
-    for button in page.locator(".mantine-Notification-root button").all():
-        with contextlib.suppress(Exception):
-            button.click(timeout=1000)
+    page.evaluate(
+        """() => {
+            for (const el of document.querySelectorAll('[class*="Notification"] button')) {
+                el.click();
+            }
+        }"""
+    )
 
 
 def gui_input(page, label: str):
