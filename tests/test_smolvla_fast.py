@@ -1,0 +1,241 @@
+"""The fast SmolVLA path on the tiny random model: equivalent to stock fp32, falls back loudly,
+does what its preset flags say, warms up without blocking.
+
+Relative error = ||fast - stock|| / ||stock|| (Frobenius over the chunk) on the *unnormalised*
+actions (after lerobot's postprocessor), for the same weights, inputs and `noise` tensor.
+"""
+
+from __future__ import annotations
+
+import re
+import threading
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+
+from policy import smolvla_fast as sf
+from policy.features import CAMERAS, STATE, image_key
+from policy.smolvla_offline import build_smolvlm_dir, make_random_policy, make_smolvla_config
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def tiny() -> tuple[Any, Any, Any, dict[str, Any], torch.Tensor]:
+    """(policy, pre, post, batch, noise) for the tiny random SmolVLA, two 256 px cameras."""
+    config = make_smolvla_config(build_smolvlm_dir("tiny"), "tiny")
+    policy, pre, post = make_random_policy(config, seed=0)
+    rng = np.random.default_rng(0)
+    obs: dict[str, Any] = {STATE: torch.tensor([0.0, -20.0, 30.0, 10.0, 0.0, 40.0]), "task": "x"}
+    obs["task"] = "pick up the red cube"
+    for cam in CAMERAS:
+        obs[image_key(cam)] = torch.from_numpy(rng.random((3, 256, 256), dtype=np.float32))
+    with torch.inference_mode():
+        batch = pre(obs)
+    noise = torch.randn(1, config.chunk_size, config.max_action_dim, generator=torch.Generator())
+    return policy, pre, post, batch, noise
+
+
+def _actions(post: Any, chunk: torch.Tensor) -> torch.Tensor:
+    """Unnormalised (chunk, 6) actions [SO-100 units]."""
+    with torch.inference_mode():
+        return post(chunk.clone())[0].float()
+
+
+def _run(handle_or_policy: Any, batch: dict[str, Any], noise: torch.Tensor) -> torch.Tensor:
+    with torch.inference_mode():
+        return handle_or_policy.predict_action_chunk(dict(batch), noise=noise.clone())
+
+
+def test_pinned_version_matches_the_lock() -> None:
+    lock = (ROOT / "requirements.lock").read_text()
+    assert re.search(rf"^lerobot=={re.escape(sf.PINNED_LEROBOT)}$", lock, re.M)
+    assert sf.check_version() is None
+
+
+@pytest.mark.parametrize("preset", ["fast", "fast-vbatch"])
+def test_fast_matches_stock_fp32_within_1_percent(tiny: Any, preset: str) -> None:
+    policy, _, post, batch, noise = tiny
+    stock = _actions(post, _run(policy, batch, noise))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", sf.FastPathWarning)
+        handle = sf.accelerate(policy, preset)
+    assert handle.active and handle.fallback_reason is None
+    fast = _actions(post, _run(handle, batch, noise))
+    err = sf.relative_error(fast, stock)
+    assert 0 < err < 0.01, f"rel. error {err:.4%}"
+    # the stock policy itself is untouched: still fp32 and bit-identical
+    assert next(policy.parameters()).dtype == torch.float32
+    assert torch.equal(_actions(post, _run(policy, batch, noise)), stock)
+
+
+def test_adapters_attach(tiny: Any) -> None:
+    handle = sf.accelerate(tiny[0], "fast")
+    fast = handle.fast
+    vwe = fast.model.vlm_with_expert
+    assert vwe.vlm.model.vision_model.embeddings.patch_embedding.__class__ is sf.PatchLinear
+    assert vwe.get_attention_interface().__name__ == "attend"
+    assert fast.model.action_out_proj.weight.dtype == torch.float32
+    assert fast.model.state_proj.weight.dtype == torch.bfloat16
+
+
+def test_vision_batch_makes_one_siglip_call_for_both_cameras(tiny: Any) -> None:
+    policy, _, _, batch, noise = tiny
+    handle = sf.accelerate(policy, "fast-vbatch")
+    vision = handle.fast.model.vlm_with_expert.vlm.model.vision_model
+    batches: list[int] = []
+    hook = vision.register_forward_pre_hook(
+        lambda m, a, kw: batches.append(kw["pixel_values"].shape[0]), with_kwargs=True
+    )
+    try:
+        _run(handle, batch, noise)
+    finally:
+        hook.remove()
+    assert batches == [len(CAMERAS)]
+    assert "embed_image" not in vars(handle.fast.model.vlm_with_expert)  # class method again
+
+
+def test_patch_linear_is_the_conv(tiny: Any) -> None:
+    conv = tiny[0].model.vlm_with_expert.vlm.model.vision_model.embeddings.patch_embedding
+    x = torch.randn(2, 3, 64, 64)
+    with torch.inference_mode():
+        torch.testing.assert_close(sf.PatchLinear(conv)(x), conv(x), rtol=1e-5, atol=1e-5)
+
+
+def test_sdpa_matches_eager_with_padded_rows(tiny: Any) -> None:
+    vwe = tiny[0].model.vlm_with_expert
+    h, kv, d = vwe.num_attention_heads, vwe.num_key_value_heads, 16
+    q, k, v = torch.randn(1, 5, h, d), torch.randn(1, 7, kv, d), torch.randn(1, 7, kv, d)
+    mask = torch.ones(1, 5, 7, dtype=torch.bool)
+    mask[:, :, 5:] = False
+    mask[:, 4] = False  # a fully masked (padding) row: uniform in eager, must not be NaN
+    ref = vwe.eager_attention_forward(mask, 1, d, q, k, v)
+    out = sf.make_sdpa_attention(h, kv)(mask, 1, d, q, k, v)
+    torch.testing.assert_close(out, ref, rtol=1e-4, atol=1e-5)
+
+
+def test_changed_internals_fall_back_to_stock_loudly(tiny: Any, monkeypatch: Any) -> None:
+    policy, _, post, batch, noise = tiny
+    stock = _actions(post, _run(policy, batch, noise))
+    changed = (*sf.EXPECTED["sdpa"], sf.Expect("model.vlm_with_expert.fused_qkv_proj"))
+    monkeypatch.setitem(sf.EXPECTED, "sdpa", changed)
+    with pytest.warns(sf.FastPathWarning, match="fused_qkv_proj: missing"):
+        handle = sf.accelerate(policy, "fast")
+    assert not handle.active and handle.fast is None
+    assert "fused_qkv_proj" in handle.fallback_reason
+    assert torch.equal(_actions(post, _run(handle, batch, noise)), stock)
+
+
+def test_a_policy_with_a_changed_signature_falls_back(tiny: Any) -> None:
+    policy, _, post, batch, noise = tiny
+    stock = _actions(post, _run(policy, batch, noise))
+    vwe = policy.model.vlm_with_expert
+    original = vwe.eager_attention_forward
+    vwe.eager_attention_forward = lambda *args: original(*args)  # a "new lerobot" signature
+    try:
+        with pytest.warns(sf.FastPathWarning, match="eager_attention_forward: signature"):
+            handle = sf.accelerate(policy, "fast")
+        assert not handle.active
+        assert torch.equal(_actions(post, _run(handle, batch, noise)), stock)
+    finally:
+        del vwe.eager_attention_forward
+
+
+def test_a_policy_missing_an_attribute_falls_back(tiny: Any) -> None:
+    policy = tiny[0]
+    with pytest.warns(sf.FastPathWarning, match="action_out_proj: missing"):
+        handle = sf.accelerate(policy.model, "fast")  # not a SmolVLAPolicy: no .model. path
+    assert not handle.active and handle.fast is None
+
+
+@pytest.mark.parametrize(("preset", "steps", "pad"), [("fast-3steps", 3, 64), ("fast-256", 4, 256)])
+def test_preset_flags_do_what_they_say(tiny: Any, preset: str, steps: int, pad: int) -> None:
+    policy, _, _, batch, noise = tiny
+    handle = sf.accelerate(policy, preset)
+    fast = handle.fast
+    assert fast.config.num_steps == steps and policy.config.num_steps == 4
+    assert tuple(fast.config.resize_imgs_with_padding) == (pad, pad)
+    assert tuple(policy.config.resize_imgs_with_padding) == (64, 64)
+    calls: list[int] = []
+    sizes: list[int] = []
+    model = fast.model
+    step = model.denoise_step
+    model.denoise_step = lambda **kw: (calls.append(1), step(**kw))[1]
+    vision = model.vlm_with_expert.vlm.model.vision_model
+    hook = vision.register_forward_pre_hook(
+        lambda m, a, kw: sizes.append(kw["pixel_values"].shape[-1]), with_kwargs=True
+    )
+    try:
+        _run(handle, batch, noise)
+    finally:
+        hook.remove()
+        del model.denoise_step
+    assert len(calls) == steps
+    assert sizes == [pad] * len(CAMERAS)
+
+
+def test_restore_gives_stock_outputs(tiny: Any) -> None:
+    policy, _, post, batch, noise = tiny
+    stock = _actions(post, _run(policy, batch, noise))
+    handle = sf.accelerate(policy, "fast")
+    assert not torch.equal(_actions(post, _run(handle, batch, noise)), stock)
+    handle.restore()
+    assert not handle.active and handle.fast is None
+    assert torch.equal(_actions(post, _run(handle, batch, noise)), stock)
+
+
+def test_stock_preset_is_stock(tiny: Any) -> None:
+    policy, _, post, batch, noise = tiny
+    handle = sf.accelerate(policy, "stock")
+    assert not handle.active and handle.fallback_reason is None
+    assert torch.equal(_run(handle, batch, noise), _run(policy, batch, noise))
+
+
+def test_unknown_preset_lists_the_valid_ones() -> None:
+    with pytest.raises(ValueError, match="fast-5steps"):
+        sf.get_preset("fastest")
+    with pytest.raises(ValueError, match="multiple of 64"):
+        sf.FastPreset("bad", image_pad=300)
+
+
+def test_warm_up_runs_in_the_background_while_stock_serves(tiny: Any) -> None:
+    policy, _, post, batch, noise = tiny
+    deferred = sf.FastPreset("deferred", bf16=True, sdpa=True, compile_denoise=False)
+    handle = sf.accelerate(policy, deferred)
+    handle._active = False  # as a compile preset starts: inactive until warm
+    handle.ready.clear()
+    returned = threading.Event()
+    got: list[tuple[str, BaseException | None, bool]] = []
+
+    def on_ready(h: sf.FastHandle, error: BaseException | None) -> None:
+        # waits for the caller: if warm_up_async blocked until here, this would time out
+        got.append((threading.current_thread().name, error, returned.wait(timeout=30)))
+
+    t0 = time.perf_counter()
+    thread = sf.warm_up_async(handle, batch, on_ready)
+    call_s = time.perf_counter() - t0
+    returned.set()
+    stock = _actions(post, _run(policy, batch, noise))
+    thread.join(timeout=60)
+    assert handle.ready.is_set() and handle.active
+    assert len(got) == 1
+    name, error, caller_returned_first = got[0]
+    assert error is None and caller_returned_first and name.startswith("smolvla-warm-")
+    assert call_s < 1.0
+    assert handle.warm_up_s is not None and handle.warm_up_s > 0
+    assert sf.relative_error(_actions(post, _run(handle, batch, noise)), stock) < 0.01
+
+
+def test_a_failed_warm_up_stays_stock_and_says_so(tiny: Any) -> None:
+    policy, _, _, batch, noise = tiny
+    handle = sf.accelerate(policy, "fast")
+    got: list[BaseException | None] = []
+    with pytest.warns(sf.FastPathWarning, match="warm-up failed"):
+        sf.warm_up_async(handle, {"task": "no images"}, lambda h, e: got.append(e)).join(60)
+    assert isinstance(got[0], Exception) and not handle.active
+    assert "warm-up failed" in handle.fallback_reason
