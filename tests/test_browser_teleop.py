@@ -84,7 +84,9 @@ def test_drag_gizmo_then_record_and_save(playground: Playground, artifacts: Path
             return d if np.linalg.norm(d) > 0.02 else None
 
         moved = _wait(jaw_moved, 30, "the gripper to move in the browser")
-        assert float(np.dot(moved, axis)) > 0.7 * np.linalg.norm(moved)  # along the drag
+        # toward the target: a 5-DoF arm keeps the fingers down, so it cannot follow every
+        # arrow exactly (a tilted arrow moves it mostly horizontally)
+        assert float(np.dot(moved, axis)) > 0.3 * np.linalg.norm(moved)
         close_notifications(page)
         page.screenshot(path=str(artifacts / "browser_teleop.png"))
 
