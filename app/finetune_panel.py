@@ -23,8 +23,10 @@ import numpy as np
 import viser
 import viser.uplot
 
+from app.access import Gate
 from app.policy_catalog import RUNS_DIR, find_checkpoints, policy_choices, quick_eval
 from app.policy_runtime import PolicyRuntime
+from app.roles import Right
 
 if TYPE_CHECKING:
     from policy.finetune import FinetuneJob, FinetuneProgress
@@ -51,10 +53,12 @@ class FinetunePanel:
         data_dir: str | Path,
         notify: Callable[[str, str], None],
         policies_changed_cb: Callable[[], None] | None = None,
+        gate: Gate | None = None,
     ) -> None:
         """`notify(level, text)` with level info | warning | error; `policies_changed_cb()` is
         called (from a worker thread) when a new checkpoint joins the policy list."""
         self.server, self.runtime, self.data_dir = server, runtime, Path(data_dir)
+        self.gate = gate or Gate.open(server)  # finetunes and policy swaps: teacher only
         self._notify, self._changed = notify, policies_changed_cb or (lambda: None)
         self.job: FinetuneJob | None = None
         self._task_text = ""  # the instruction of the last finetune's first dataset
@@ -97,11 +101,18 @@ class FinetunePanel:
             self.eval_episodes = gui.add_number("Eval episodes", 5, min=1, max=100, step=1)
             self.eval_button = gui.add_button("Quick evaluation")
             self.eval_result = gui.add_markdown("")
-        self.start_button.on_click(lambda _: self._start())
-        self.cancel_button.on_click(lambda _: self._cancel())
+        teach, on = Right.TEACH, self.gate.on
+        for handle in (self.base, self.steps, self.batch, self.policy, self.eval_episodes):
+            self.gate.value(handle, teach, lambda _: None)
+        self.start_button.on_click(on(teach, lambda _: self._start()))
+        self.cancel_button.on_click(on(teach, lambda _: self._cancel()))
         self.refresh_button.on_click(lambda _: self.refresh())
-        self.use_button.on_click(lambda _: self._background(self._use, self.policy.value))
-        self.eval_button.on_click(lambda _: self._background(self._eval, self.policy.value))
+        self.use_button.on_click(
+            on(teach, lambda _: self._background(self._use, self.policy.value))
+        )
+        self.eval_button.on_click(
+            on(teach, lambda _: self._background(self._eval, self.policy.value))
+        )
 
     def refresh(self, select: str | None = None) -> None:
         """Re-read the datasets, bases and policies under the data dir."""
@@ -116,7 +127,9 @@ class FinetunePanel:
             for d in datasets:
                 label = f"{d.name} ({d.episodes} ep)"
                 value = ticked.get(d.name, len(datasets) == 1)
-                self._ds_boxes[d.name] = self.server.gui.add_checkbox(label, value)
+                box = self.server.gui.add_checkbox(label, value)
+                self.gate.value(box, Right.TEACH, lambda _: None)
+                self._ds_boxes[d.name] = box
                 self._ds_tasks[d.name] = d.tasks
         runs = {f"checkpoint: {k}": str(v) for k, v in find_checkpoints(self.data_dir).items()}
         self._bases = {TINY: "tiny", **runs, **({HUB_BASE: HUB_BASE} if hub_online() else {})}

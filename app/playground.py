@@ -12,7 +12,9 @@ import numpy as np
 import viser
 
 from app import web_assets
+from app.access import Gate, is_loopback
 from app.camera_feed import CameraFeed
+from app.control_panel import ControlPanel
 from app.drivers import JointTargetDriver
 from app.finetune_panel import FinetunePanel
 from app.policies import load_policy
@@ -20,6 +22,7 @@ from app.policy_panel import PolicyPanel
 from app.policy_runtime import PolicyRuntime
 from app.record_panel import RecordPanel
 from app.recorder import Recorder
+from app.roles import AccessConfig, AccessControl, Right
 from app.sim_thread import Reset, SetPaused, SimEvent, SimThread
 from app.teleop import TeleopDriver
 from app.teleop_panel import TeleopPanel
@@ -44,6 +47,8 @@ class ServeConfig:
     trust_policy_server: bool = False
     camera_hz: float = 4.0  # [Hz] UI camera feed rate
     verbose: bool = False  # viser's own logging
+    teacher_passcode: str | None = None  # None on loopback: one local user with every right
+    idle_timeout_s: float = 120.0  # [s] a driver's seat is freed after this without driving
 
 
 class Playground:
@@ -67,6 +72,15 @@ class Playground:
             host=config.host, port=config.port, label="SmolVLA Playground", verbose=config.verbose
         )
         self.server.gui.configure_theme(**web_assets.theme())
+        self.server.gui.main_panel.dock_right()  # the control panel docked at the right edge
+        self.access = AccessControl(
+            AccessConfig(
+                passcode=config.teacher_passcode,
+                loopback=is_loopback(config.host),
+                idle_timeout_s=config.idle_timeout_s,
+            )
+        )
+        self.gate = Gate(self.server, self.access)
         cam = self.server.initial_camera
         cam.position = (0.75, -0.55, 0.45)  # [m] looking at the workspace from the front right
         cam.look_at = (0.18, 0.0, 0.05)
@@ -81,11 +95,18 @@ class Playground:
             self.runtime,
             on_run=lambda: self.sim.set_driver(self.runtime.driver),
             notify=lambda level, text: self.notify(SimEvent(level, text)),
+            gate=self.gate,
         )
         say = lambda level, text: self.notify(SimEvent(level, text))  # noqa: E731
         self.teleop = TeleopDriver(self.env.model)
         self.teleop_panel = TeleopPanel(
-            self.server, self.sim, self.runtime, self.teleop, self.last_instruction, say
+            self.server,
+            self.sim,
+            self.runtime,
+            self.teleop,
+            self.last_instruction,
+            say,
+            gate=self.gate,
         )
         self.recorder = Recorder(self.sim, config.data_dir)
         self.record_panel = RecordPanel(
@@ -95,8 +116,11 @@ class Playground:
             self.last_instruction,
             on_start=lambda: setattr(self.cameras, "enabled", True),  # live preview
             notify=say,
+            gate=self.gate,
         )
-        self.finetune_panel = FinetunePanel(self.server, self.runtime, config.data_dir, say)
+        self.finetune_panel = FinetunePanel(
+            self.server, self.runtime, config.data_dir, say, gate=self.gate
+        )
         self._build_views()
         self.cameras = CameraFeed(
             self.env.model,
@@ -128,6 +152,7 @@ class Playground:
         self.panel.start()
         self.teleop_panel.start()
         self.record_panel.start_thread()
+        self.control.start()
         self._status_thread.start()
 
     def stop(self) -> None:
@@ -136,6 +161,7 @@ class Playground:
         if job is not None and job.progress().state == "running":
             job.cancel()  # never leave a training subprocess behind
         self.panel.stop()
+        self.control.stop()
         self.teleop_panel.stop()
         self.record_panel.stop_thread()
         self.runtime.close()
@@ -162,10 +188,16 @@ class Playground:
         with gui.add_folder("About", expand_by_default=False):
             gui.add_markdown(web_assets.read_text("help.md"))
         self.status = gui.add_markdown("starting...")
+        self.control = ControlPanel(
+            self.server,
+            self.gate,
+            on_seat_lost=lambda _cid: self.teleop_panel.drop_drag(),
+            order=self.status.order + 0.5,  # each browser's Control folder under the status
+        )
         reset = gui.add_button("Reset", hint="New seed: cubes placed anew, arm at home")
         self.pause = gui.add_button("Pause", hint="Freeze / resume the physics")
-        reset.on_click(lambda _: self.reset())
-        self.pause.on_click(lambda _: self.toggle_pause())
+        reset.on_click(self.gate.on(Right.TEACH, lambda _: self.reset()))
+        self.pause.on_click(self.gate.on(Right.DRIVE, lambda _: self.toggle_pause()))
 
     def _build_views(self) -> None:
         gui = self.server.gui
@@ -188,7 +220,7 @@ class Playground:
                     step=0.5,
                     initial_value=float(np.round(now[i], 1)),
                 )
-                s.on_update(self._slider_cb(i))
+                self.gate.value(s, Right.DRIVE, self._slider_cb(i))
                 self.sliders.append(s)
 
     def _slider_cb(self, index: int):
@@ -238,6 +270,7 @@ class Playground:
             f"**sim** {s.sim_time:6.1f} s · **real-time factor** {s.rtf:4.2f} · "
             f"**late ticks** {s.late_ticks} / {s.ticks} · **browsers** {n} · "
             f"seed {self.env.seed} · {state} · control: {driver}"
+            + ("" if self.access.open_access else f" · **driving:** {self.control.driving_now()}")
         )
 
     def _status_loop(self) -> None:

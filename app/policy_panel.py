@@ -19,7 +19,9 @@ import numpy as np
 import viser
 import viser.uplot
 
+from app.access import Gate
 from app.policy_runtime import InstructionRefused, PolicyRuntime
+from app.roles import NotAllowed, Right
 from app.sim_thread import SimThread
 from policy.queue import AGGREGATE_FUNCTIONS
 from scenes.so100 import so100_to_sim
@@ -80,8 +82,11 @@ class PolicyPanel:
         on_run: Callable[[], None],
         notify: Callable[[str, str], None],
         rate_hz: float = 5.0,
+        gate: Gate | None = None,
     ) -> None:
+        """`gate` decides which browsers may drive (default: everyone)."""
         self.server, self.sim, self.runtime = server, sim, runtime
+        self.gate = gate or Gate.open(server)
         self._on_run, self._notify = on_run, notify
         self.period = 1.0 / rate_hz  # [s]
         self.fk = PathFK(sim.env.model)
@@ -100,10 +105,19 @@ class PolicyPanel:
             with gui.add_form(None) as form:
                 self.text = gui.add_text("Instruction", "put the red cube in the bin")
                 self.run_button = gui.add_button("Run", hint="Enter also runs")
-            self.run_button.on_click(lambda _: form.submit())
-            form.on_submit(lambda event: self._submit(event.client))
+            gate = self.gate
+            gate.value(self.text, Right.DRIVE, lambda _: None)
+
+            def run_clicked(event: viser.GuiEvent) -> None:
+                self._submit(event.client_id)
+                form.submit()  # clears the browsers' "edited" marks; ignored below
+
+            self.run_button.on_click(gate.on(Right.DRIVE, run_clicked))
+            form.on_submit(
+                gate.on(Right.DRIVE, lambda e: e.client_id is None or self._submit(e.client_id))
+            )
             self.stop_button = gui.add_button("Stop", color="red", hint="Drop the queue; hold")
-            self.stop_button.on_click(lambda _: self.runtime.stop())
+            self.stop_button.on_click(gate.on(Right.DRIVE, lambda _: self.runtime.stop()))
             self.message = gui.add_markdown("")
             self.gauge = gui.add_html(gauge_html(0, self.runtime.policy.chunk_size, 0.7, "idle"))
             self.counters = gui.add_markdown("")
@@ -132,14 +146,22 @@ class PolicyPanel:
                 initial_value=cfg.threshold,
                 hint="Request the next chunk when queue / chunk <= g; 0 = synchronous",
             )
-            self.g_slider.on_update(lambda e: self.runtime.controller.set_threshold(e.target.value))
+            gate.value(
+                self.g_slider,
+                Right.DRIVE,
+                lambda e: self.runtime.controller.set_threshold(e.target.value),
+            )
             self.agg = gui.add_dropdown(
                 "aggregate",
                 options=tuple(AGGREGATE_FUNCTIONS),
                 initial_value=cfg.aggregate,
                 hint="How overlapping chunks are merged",
             )
-            self.agg.on_update(lambda e: self.runtime.controller.set_aggregate(e.target.value))
+            gate.value(
+                self.agg,
+                Right.DRIVE,
+                lambda e: self.runtime.controller.set_aggregate(e.target.value),
+            )
             self.latency = gui.add_slider(
                 "added latency [s]",
                 min=0.0,
@@ -148,7 +170,9 @@ class PolicyPanel:
                 initial_value=0.0,
                 hint="Extra compute time per chunk, to see what slow inference does",
             )
-            self.latency.on_update(lambda e: self.runtime.set_latency(e.target.value))
+            gate.value(
+                self.latency, Right.DRIVE, lambda e: self.runtime.set_latency(e.target.value)
+            )
         scene = self.server.scene
         empty = np.zeros((1, 2, 3), dtype=np.float32)
         self.path = scene.add_line_segments(
@@ -168,9 +192,14 @@ class PolicyPanel:
             visible=False,
         )
 
-    def _submit(self, client: viser.ClientHandle | None) -> None:
+    def _submit(self, client_id: int | None) -> None:
+        """Run the instruction in the box for browser `client_id` (limits checked per browser)."""
         try:
+            self.gate.access.check_instruction(client_id, self.text.value)
             text = self.runtime.run(self.text.value)
+        except NotAllowed as e:
+            self.gate.tell(client_id, str(e))
+            return
         except (InstructionRefused, ValueError) as e:
             self.message.content = f"**Not run:** {e}"
             self._notify("warning", str(e))

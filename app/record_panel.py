@@ -16,10 +16,18 @@ from pathlib import Path
 
 import viser
 
+from app.access import Gate
 from app.recorder import Episode, Recorder, RecorderError
 from app.replay import GhostReplay, export_html
+from app.roles import Right
 from app.scene_meshes import BodyMesh
-from policy.dataset import DatasetNameError, EmptyEpisodeError, list_datasets, validate_name
+from policy.dataset import (
+    DatasetNameError,
+    EmptyEpisodeError,
+    list_datasets,
+    trash_dataset,
+    validate_name,
+)
 from policy.features import FPS
 
 log = logging.getLogger(__name__)
@@ -49,8 +57,11 @@ class RecordPanel:
         on_start: Callable[[], None],
         notify: Callable[[str, str], None],
         rate_hz: float = 4.0,
+        gate: Gate | None = None,
     ) -> None:
+        """`gate` decides which browsers may record and delete (default: everyone)."""
         self.server, self.recorder = server, recorder
+        self.gate = gate or Gate.open(server)
         self.meshes = meshes
         self._last_instruction, self._on_start, self._notify = last_instruction, on_start, notify
         self.period = 1.0 / rate_hz  # [s]
@@ -78,12 +89,24 @@ class RecordPanel:
         with gui.add_folder("Datasets"):
             self.refresh_button = gui.add_button("Refresh list")
             self.table = gui.add_markdown(datasets_markdown(self.recorder.data_dir))
-        self.start_button.on_click(lambda _: self._guard(self.start))
-        self.stop_button.on_click(lambda _: self._guard(self.stop))
-        self.review_button.on_click(lambda _: self._guard(self.review))
-        self.save_button.on_click(lambda _: self._guard(self.save))
-        self.discard_button.on_click(lambda _: self._guard(self.discard))
-        self.export_button.on_click(lambda _: self._guard(self.export))
+            self.to_delete = gui.add_dropdown("Dataset to delete", self._dataset_names())
+            self.delete_button = gui.add_button(
+                "Move to trash", hint="Teacher only; kept in <data dir>/.trash", color="red"
+            )
+        gate, drive, teach = self.gate, Right.DRIVE, Right.TEACH
+        gate.value(self.task, drive, lambda _: None)
+        gate.value(self.dataset, drive, lambda _: None)
+        gate.value(self.to_delete, teach, lambda _: None)
+        for button, action, right in (
+            (self.start_button, self.start, drive),
+            (self.stop_button, self.stop, drive),
+            (self.review_button, self.review, drive),
+            (self.save_button, self.save, drive),
+            (self.discard_button, self.discard, drive),
+            (self.export_button, self.export, drive),
+            (self.delete_button, self.delete, teach),
+        ):
+            button.on_click(gate.on(right, lambda _, a=action: self._guard(a)))
         self.refresh_button.on_click(lambda _: self._guard(self.refresh_datasets))
 
     def _guard(self, action: Callable[[], None]) -> None:
@@ -155,8 +178,23 @@ class RecordPanel:
             log.exception("export failed")
             self._say("error", f"export failed: {e}")
 
+    def delete(self) -> None:
+        """Move the chosen dataset to the trash folder (the teacher's clean-up)."""
+        name = self.to_delete.value
+        if name not in self._dataset_names():
+            raise DatasetNameError("pick a dataset to delete")
+        dest = trash_dataset(self.recorder.data_dir, name)
+        self.refresh_datasets()
+        self._say("info", f"Dataset `{name}` moved to `{dest}`.")
+
+    def _dataset_names(self) -> tuple[str, ...]:
+        return tuple(d.name for d in list_datasets(self.recorder.data_dir)) or ("(none)",)
+
     def refresh_datasets(self) -> None:
         self.table.content = datasets_markdown(self.recorder.data_dir)
+        names = self._dataset_names()
+        if tuple(self.to_delete.options) != names:
+            self.to_delete.options = names
 
     # ---- refresh ---------------------------------------------------------------------------------
     def start_thread(self) -> None:

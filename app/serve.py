@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+from app.access import resolve_passcode
 from app.errors import CliError
 
 
@@ -29,6 +30,19 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--trust-policy-server",
         action="store_true",
         help="allow a non-loopback policy server (its pickles can run code here)",
+    )
+    p.add_argument(
+        "--teacher-passcode",
+        metavar="CODE",
+        help="unlocks the teacher role and turns on roles (also: env SMOLVLA_TEACHER_PASSCODE); "
+        "generated and printed when serving beyond loopback without one",
+    )
+    p.add_argument(
+        "--idle-timeout",
+        type=float,
+        default=120.0,
+        metavar="SECONDS",
+        help="free the driver's seat after this long without driving (default 120)",
     )
     p.set_defaults(func=run)
 
@@ -59,6 +73,11 @@ def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     _check_bindable(args.host, args.port)
     busy = args.port != 0 and _port_busy(args.host, args.port)
+    passcode, generated = resolve_passcode(args.host, args.teacher_passcode)
+    if passcode is not None and len(passcode) < 4:
+        raise CliError("--teacher-passcode needs at least 4 characters")
+    if not args.idle_timeout > 0:
+        raise CliError(f"--idle-timeout must be > 0 seconds, got {args.idle_timeout}")
     from app.playground import Playground, ServeConfig  # heavy imports after arg checks
 
     app = Playground(
@@ -70,12 +89,18 @@ def run(args: argparse.Namespace) -> int:
             policy=args.policy,
             policy_server=args.policy_server,
             trust_policy_server=args.trust_policy_server,
+            teacher_passcode=passcode,
+            idle_timeout_s=args.idle_timeout,
         )
     )
     if busy and app.port != args.port:
         print(f"port {args.port} is busy; serving on port {app.port} instead", flush=True)
     app.start()
     print(f"SmolVLA Playground at {app.url}  (Ctrl-C to stop)", flush=True)
+    if generated:
+        print(f"Teacher passcode: {passcode}  (serving beyond loopback needs one)", flush=True)
+    elif passcode is not None:
+        print("Roles are on: browsers watch until they request control.", flush=True)
     try:
         while app.sim.is_alive():
             time.sleep(0.5)

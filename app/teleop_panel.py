@@ -17,7 +17,9 @@ import mujoco
 import numpy as np
 import viser
 
+from app.access import Gate
 from app.policy_runtime import InstructionRefused, PolicyRuntime
+from app.roles import Right
 from app.sim_thread import SimThread
 from app.teleop import TeleopDriver
 from scenes.tabletop import TCP_SITE
@@ -62,8 +64,11 @@ class TeleopPanel:
         last_instruction: Callable[[], str],
         notify: Callable[[str, str], None],
         rate_hz: float = 10.0,
+        gate: Gate | None = None,
     ) -> None:
+        """`gate` decides which browsers may drive (default: everyone)."""
         self.server, self.sim, self.runtime, self.driver = server, sim, runtime, driver
+        self.gate = gate or Gate.open(server)
         self._last_instruction, self._notify = last_instruction, notify
         self.period = 1.0 / rate_hz  # [s]
         self.fk = TcpFK(sim.env.model)
@@ -82,6 +87,7 @@ class TeleopPanel:
         self.gizmo = scene.add_transform_controls(
             GIZMO, scale=0.12, line_width=4.0, depth_test=False, position=pos, wxyz=wxyz
         )
+        drive = self.gate.on
         self.gizmo.on_update(self._on_gizmo)
         self.server.on_client_disconnect(self._on_disconnect)
         with gui.add_folder("Teleop"):
@@ -92,17 +98,19 @@ class TeleopPanel:
             self.gripper = gui.add_slider("gripper [0..100]", 0.0, 100.0, 1.0, 50.0)
             self.jog_step = gui.add_slider("jog step [mm]", 1.0, 50.0, 1.0, 10.0)
             self.message = gui.add_markdown("Drag the gizmo at the gripper, or jog: W/S A/D E/Q")
-        self.take_button.on_click(lambda _: self.take_over())
-        self.back_button.on_click(lambda e: self.hand_back())
-        self.open_button.on_click(lambda e: self._grip(100.0, e.client))
-        self.close_button.on_click(lambda e: self._grip(0.0, e.client))
-        self.gripper.on_update(lambda e: self._grip(e.target.value, e.client))
+        D = Right.DRIVE
+        self.take_button.on_click(drive(D, lambda _: self.take_over()))
+        self.back_button.on_click(drive(D, lambda e: self.hand_back()))
+        self.open_button.on_click(drive(D, lambda e: self._grip(100.0, e.client)))
+        self.close_button.on_click(drive(D, lambda e: self._grip(0.0, e.client)))
+        self.gate.value(self.gripper, D, lambda e: self._grip(e.target.value, e.client))
+        self.gate.value(self.jog_step, D, lambda e: None)
         for label, key, direction in JOG_KEYS:
             cmd = gui.add_command(label, hotkey=key, description="Teleop: move the gripper")
-            cmd.on_trigger(self._jog_cb(np.array(direction)))
+            cmd.on_trigger(drive(D, self._jog_cb(np.array(direction))))
         for label, key, value in (("Open gripper", "O", 100.0), ("Close gripper", "C", 0.0)):
             cmd = gui.add_command(label, hotkey=key, description="Teleop gripper")
-            cmd.on_trigger(lambda e, v=value: self._grip(v, e.client))
+            cmd.on_trigger(drive(D, lambda e, v=value: self._grip(v, e.client)))
 
     # ---- actions ---------------------------------------------------------------------------------
     @property
@@ -141,7 +149,6 @@ class TeleopPanel:
     def _jog_cb(self, direction: np.ndarray) -> Callable[[viser.CommandEvent], None]:
         def cb(event: viser.CommandEvent) -> None:
             self.take_over()
-            self._drag_client = event.client_id
             self.driver.jog(direction * 1e-3 * float(self.jog_step.value))
 
         return cb
@@ -149,7 +156,11 @@ class TeleopPanel:
     async def _on_gizmo(self, event: viser.TransformControlsEvent) -> None:
         """Ordered by viser (async): record the pose only; never block the event loop."""
         try:
+            if self.dragging and event.client_id != self._drag_client:
+                return  # one hand on the gizmo at a time
             if event.phase == "start":
+                if not self.gate.allows(event.client_id, Right.DRIVE):
+                    return  # the refresh loop puts the gizmo back at the gripper
                 self.dragging = True
                 self.drags += 1
                 self._drag_client = event.client_id
@@ -166,10 +177,15 @@ class TeleopPanel:
             self._notify("error", f"teleop: {e}")
 
     def _on_disconnect(self, client: viser.ClientHandle) -> None:
-        if client.client_id == self._drag_client or self.dragging:
-            self.dragging = False
-            self._drag_client = None
-            self.driver.release()  # never follow a target nobody is holding
+        """The browser holding the gizmo left: drop its target (others' drags go on)."""
+        if client.client_id == self._drag_client:
+            self.drop_drag()
+
+    def drop_drag(self) -> None:
+        """End any drag now and stop following its target (the arm holds where it is)."""
+        self.dragging = False
+        self._drag_client = None
+        self.driver.release()  # never follow a target nobody is holding
 
     # ---- refresh ---------------------------------------------------------------------------------
     def start(self) -> None:

@@ -429,3 +429,23 @@ __all__ = [
     "repo_id_for",
     "validate_name",
 ]
+
+
+def trash_dataset(data_dir: str | Path, name: str) -> Path:
+    """Move dataset `name` to `data_dir/.trash/<name>-<UTC time>` (recoverable by moving it
+    back) and return the new path. Refuses an invalid name, a missing dataset, or one a writer is
+    appending to right now."""
+    root = Path(data_dir) / validate_name(name)
+    if not (root / "meta" / "info.json").is_file():
+        raise DatasetNameError(f"no dataset named {name!r} in {data_dir}")
+    if EpisodeJournal(root).is_open:
+        raise DatasetNameError(f"dataset {name!r} is being written; try again after the save")
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
+    dest = Path(data_dir) / ".trash" / f"{name}-{stamp}"
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    n = 1
+    while dest.exists():
+        n += 1
+        dest = dest.with_name(f"{name}-{stamp}-{n}")
+    root.rename(dest)
+    return dest

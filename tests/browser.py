@@ -46,6 +46,26 @@ def browser_page(url: str, width: int = 1400, height: int = 900) -> Iterator:
             browser.close()
 
 
+@contextlib.contextmanager
+def browser_pages(url: str, n: int, width: int = 1100, height: int = 800) -> Iterator[list]:
+    """`n` pages of one Chromium, each in its own context: `n` separate viser clients."""
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=FLAGS)
+        try:
+            pages = []
+            for _ in range(n):
+                page = browser.new_context(viewport={"width": width, "height": height}).new_page()
+                page.set_default_timeout(120_000)
+                page.goto(url)
+                wait_connected(page)
+                pages.append(page)
+            yield pages
+        finally:
+            browser.close()
+
+
 def wait_connected(page, timeout_ms: int = 60_000) -> None:
     page.wait_for_function(
         "() => window.__viserSceneTree !== undefined && "
@@ -148,3 +168,17 @@ def gui_slider(page, label: str):
     label_el = page.locator("label").filter(has_text=label).first
     row = label_el.locator("xpath=ancestor::div[contains(@class, 'mantine-Flex-root')][1]")
     return row.get_by_role("slider").first
+
+
+def wait_until(predicate, timeout_s: float, what: str):
+    """Poll `predicate()` every 0.2 s until it returns something truthy (returned), or fail
+    saying `what` did not happen within `timeout_s` [s]."""
+    import time
+
+    end = time.time() + timeout_s
+    while time.time() < end:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.2)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")

@@ -21,6 +21,7 @@ from policy.dataset import (
     EmptyEpisodeError,
     list_datasets,
     recover_dataset,
+    trash_dataset,
 )
 from policy.features import ACTION, FPS, IMAGE_SIZE, ROBOT_TYPE, STATE, dataset_features
 from scenes.env import TabletopEnv
@@ -202,3 +203,18 @@ def test_concurrent_saves_wait_for_each_other(tmp_path: Path) -> None:
     ds = load(tmp_path, "busy")
     assert ds.num_episodes == 3 and len(ds) == 12
     assert set(ds.meta.tasks.index) == {"task 0", "task 1", "task 2"}
+
+
+def test_trash_moves_a_dataset_aside_and_keeps_it(tmp_path: Path) -> None:
+    img = np.zeros((IMAGE_SIZE, IMAGE_SIZE, 3), np.uint8)
+    states = np.zeros((3, 6), dtype=np.float32)
+    DatasetWriter(tmp_path, "old").write_episode(
+        [(s, s, {"top": img, "wrist": img}) for s in states], "hold still"
+    )
+    dest = trash_dataset(tmp_path, "old")
+    assert [d.name for d in list_datasets(tmp_path)] == []  # gone from the list
+    assert dest.parent == tmp_path / ".trash" and (dest / "meta" / "info.json").is_file()
+    with pytest.raises(DatasetNameError, match="no dataset named"):
+        trash_dataset(tmp_path, "old")
+    with pytest.raises(DatasetNameError):
+        trash_dataset(tmp_path, "../etc")  # a browser's text never becomes a path
