@@ -179,7 +179,10 @@ class ControlPanel:
         with self._lock:
             views = dict(self._views)
         others_all = [browser_label(c) for c in sorted(views)]
+        connected = self.server.get_clients()
         for cid, view in views.items():
+            if cid not in connected:
+                continue  # leaving: its disconnect callback drops the view
             role = self.access.role(cid)
             you = browser_label(cid)
             drives = "nobody" if driver is None else browser_label(driver)
