@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import viser
 
 from app.access import Gate
+from app.refresh import RefreshLoop
 from app.roles import NotAllowed, Role
 
 log = logging.getLogger(__name__)
@@ -57,13 +58,11 @@ class ControlPanel:
         disconnects; `order` places the folder among the shared GUI elements."""
         self.server, self.gate, self.access = server, gate, gate.access
         self._on_seat_lost, self._order = on_seat_lost, order
-        self.period = 1.0 / rate_hz  # [s]
         self._views: dict[int, _View] = {}
         self._lock = threading.Lock()
-        self._halt = threading.Event()
         server.on_client_connect(self._connect)
         server.on_client_disconnect(self._disconnect)
-        self._thread = threading.Thread(target=self._run, name="control-panel", daemon=True)
+        self._loop = RefreshLoop("control-panel", rate_hz, self.refresh)
 
     # ---- connect / disconnect -------------------------------------------------------------------
     def _connect(self, client: viser.ClientHandle) -> None:
@@ -156,17 +155,10 @@ class ControlPanel:
 
     # ---- refresh ------------------------------------------------------------------------------
     def start(self) -> None:
-        self._thread.start()
+        self._loop.start()
 
     def stop(self) -> None:
-        self._halt.set()
-
-    def _run(self) -> None:
-        while not self._halt.wait(self.period):
-            try:
-                self.refresh()
-            except Exception:
-                log.exception("control panel refresh failed")
+        self._loop.stop()
 
     def driving_now(self) -> str:
         """'browser N' or 'nobody' (for every browser's status line)."""

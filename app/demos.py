@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from app.errors import CliError
+from app.errors import CliError, task_and_episodes
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -42,14 +42,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _check(args: argparse.Namespace) -> Any:
     from policy.dataset import DatasetNameError, validate_name
-    from scenes.tasks import TaskError, TaskSpec
 
-    try:
-        task = TaskSpec.parse(args.task).build()
-    except TaskError as e:
-        raise CliError(str(e)) from None
-    if args.episodes <= 0:
-        raise CliError(f"--episodes must be a positive number, got {args.episodes}")
+    task = task_and_episodes(args.task, args.episodes)
     try:
         validate_name(args.out.name)
     except DatasetNameError as e:

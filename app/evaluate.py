@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from app.errors import CliError
+from app.errors import CliError, task_and_episodes
 
 #: Frame rates `--video-fps` accepts: divisors of the 30 Hz control rate [1/s].
 VIDEO_FPS = (30, 15, 10, 6, 5, 3, 2, 1)
@@ -49,14 +49,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _check_args(args: argparse.Namespace) -> Any:
     """Validate everything before any episode runs; returns the task. Raises `CliError`."""
     from policy.queue import UnknownAggregateError, get_aggregate
-    from scenes.tasks import TaskError, TaskSpec
 
-    try:
-        task = TaskSpec.parse(args.task).build()
-    except TaskError as e:
-        raise CliError(str(e)) from None
-    if args.episodes <= 0:
-        raise CliError(f"--episodes must be a positive number, got {args.episodes}")
+    task = task_and_episodes(args.task, args.episodes)
     if not 0.0 <= args.threshold <= 1.0:
         raise CliError(f"--threshold G must be in [0, 1] (0 = synchronous), got {args.threshold}")
     if not (args.latency >= 0.0 and math.isfinite(args.latency)):

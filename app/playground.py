@@ -4,7 +4,6 @@ the control panel, and wires them together. This is the composition root of the 
 from __future__ import annotations
 
 import logging
-import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,6 +21,7 @@ from app.policy_panel import PolicyPanel
 from app.policy_runtime import PolicyRuntime
 from app.record_panel import RecordPanel
 from app.recorder import Recorder
+from app.refresh import RefreshLoop
 from app.roles import AccessConfig, AccessControl, Right
 from app.sim_thread import Reset, SetPaused, SimEvent, SimThread
 from app.teleop import TeleopDriver
@@ -129,8 +129,7 @@ class Playground:
             on_error=lambda msg: self._on_camera_error(msg),
             rate_hz=config.camera_hz,
         )
-        self._stop = threading.Event()
-        self._status_thread = threading.Thread(target=self._status_loop, daemon=True)
+        self._status_loop = RefreshLoop("status-line", 2.0, self._update_status)
 
     # ---- lifecycle ----------------------------------------------------------------------------
     @property
@@ -153,10 +152,10 @@ class Playground:
         self.teleop_panel.start()
         self.record_panel.start_thread()
         self.control.start()
-        self._status_thread.start()
+        self._status_loop.start()
 
     def stop(self) -> None:
-        self._stop.set()
+        self._status_loop.stop()
         job = self.finetune_panel.job
         if job is not None and job.progress().state == "running":
             job.cancel()  # never leave a training subprocess behind
@@ -273,9 +272,5 @@ class Playground:
             + ("" if self.access.open_access else f" · **driving:** {self.control.driving_now()}")
         )
 
-    def _status_loop(self) -> None:
-        while not self._stop.wait(0.5):
-            try:
-                self.status.content = self.status_text()
-            except Exception:
-                log.exception("status update failed")
+    def _update_status(self) -> None:
+        self.status.content = self.status_text()

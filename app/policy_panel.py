@@ -9,7 +9,6 @@ path is the measured tool centre point over the last few seconds, fading with ag
 from __future__ import annotations
 
 import logging
-import threading
 import time
 from collections import deque
 from collections.abc import Callable
@@ -21,6 +20,7 @@ import viser.uplot
 
 from app.access import Gate
 from app.policy_runtime import InstructionRefused, PolicyRuntime
+from app.refresh import RefreshLoop
 from app.roles import NotAllowed, Right
 from app.sim_thread import SimThread
 from policy.queue import AGGREGATE_FUNCTIONS
@@ -88,15 +88,13 @@ class PolicyPanel:
         self.server, self.sim, self.runtime = server, sim, runtime
         self.gate = gate or Gate.open(server)
         self._on_run, self._notify = on_run, notify
-        self.period = 1.0 / rate_hz  # [s]
         self.fk = PathFK(sim.env.model)
         self._t0 = time.perf_counter()
         self._plot: deque[tuple[float, float, float]] = deque(maxlen=PLOT_WINDOW)
         self._executed: deque[np.ndarray] = deque(maxlen=EXECUTED_WINDOW)
         self._last_error: str | None = None
-        self._halt = threading.Event()
         self._build()
-        self._thread = threading.Thread(target=self._run, name="policy-panel", daemon=True)
+        self._loop = RefreshLoop("policy-panel", rate_hz, self.refresh)
 
     # ---- GUI -----------------------------------------------------------------------------------
     def _build(self) -> None:
@@ -209,17 +207,10 @@ class PolicyPanel:
 
     # ---- refresh ---------------------------------------------------------------------------------
     def start(self) -> None:
-        self._thread.start()
+        self._loop.start()
 
     def stop(self) -> None:
-        self._halt.set()
-
-    def _run(self) -> None:
-        while not self._halt.wait(self.period):
-            try:
-                self.refresh()
-            except Exception:
-                log.exception("policy panel refresh failed")
+        self._loop.stop()
 
     def refresh(self) -> None:
         st = self.runtime.status()

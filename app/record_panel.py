@@ -18,6 +18,7 @@ import viser
 
 from app.access import Gate
 from app.recorder import Episode, Recorder, RecorderError
+from app.refresh import RefreshLoop
 from app.replay import GhostReplay, export_html
 from app.roles import Right
 from app.scene_meshes import BodyMesh
@@ -64,13 +65,11 @@ class RecordPanel:
         self.gate = gate or Gate.open(server)
         self.meshes = meshes
         self._last_instruction, self._on_start, self._notify = last_instruction, on_start, notify
-        self.period = 1.0 / rate_hz  # [s]
         self.ghost = GhostReplay(server, recorder.model, meshes)
         self.exported: Path | None = None
         self._seen_instruction = ""
-        self._halt = threading.Event()
         self._build()
-        self._thread = threading.Thread(target=self._run, name="record-panel", daemon=True)
+        self._loop = RefreshLoop("record-panel", rate_hz, self.refresh)
 
     # ---- GUI -------------------------------------------------------------------------------------
     def _build(self) -> None:
@@ -198,18 +197,11 @@ class RecordPanel:
 
     # ---- refresh ---------------------------------------------------------------------------------
     def start_thread(self) -> None:
-        self._thread.start()
+        self._loop.start()
 
     def stop_thread(self) -> None:
-        self._halt.set()
+        self._loop.stop()
         self.ghost.stop()
-
-    def _run(self) -> None:
-        while not self._halt.wait(self.period):
-            try:
-                self.refresh()
-            except Exception:
-                log.exception("record panel refresh failed")
 
     def refresh(self) -> None:
         rec = self.recorder

@@ -18,7 +18,7 @@ import viser
 
 from app import web_assets
 from app.scene_meshes import BodyMesh, moving_bodies
-from app.viewer import node_name
+from app.viewer import add_bodies
 from policy.features import FPS
 
 log = logging.getLogger(__name__)
@@ -39,36 +39,6 @@ def episode_poses(model: mujoco.MjModel, qpos: np.ndarray) -> tuple[np.ndarray, 
     return xpos, xquat
 
 
-def _add_bodies(
-    scene: viser.SceneApi,
-    model: mujoco.MjModel,
-    meshes: list[BodyMesh],
-    root: str,
-    pose0: tuple[np.ndarray, np.ndarray],
-    bodies: list[int],
-    opacity: float | None,
-) -> dict[int, viser.FrameHandle]:
-    """Frames `root + node_name(body)` with their meshes, for `bodies` (and static geoms)."""
-    frames = {}
-    for b in bodies:
-        name = root + node_name(model.body(b).name)
-        frames[b] = scene.add_frame(name, show_axes=False, position=pose0[0][b], wxyz=pose0[1][b])
-    for i, m in enumerate(meshes):
-        if m.body_id not in frames and not (m.body_id == 0 and opacity is None):
-            continue
-        parent = root + ("/world/static" if m.body_id == 0 else node_name(m.body))
-        r, g, b, a = m.rgba
-        scene.add_mesh_simple(
-            f"{parent}/mesh{i}",
-            m.vertices,
-            m.faces,
-            color=(int(255 * r), int(255 * g), int(255 * b)),
-            opacity=opacity if opacity is not None else (a if a < 1.0 else None),
-            flat_shading=False,
-        )
-    return frames
-
-
 class GhostReplay:
     """Plays an episode as a translucent copy of the moving bodies in the live scene."""
 
@@ -86,7 +56,7 @@ class GhostReplay:
         xpos, xquat = episode_poses(self.model, qpos)
         if self._frames is None:
             self._root = self.server.scene.add_frame(GHOST_ROOT, show_axes=False)
-            self._frames = _add_bodies(
+            self._frames = add_bodies(
                 self.server.scene,
                 self.model,
                 self.meshes,
@@ -152,7 +122,7 @@ def export_html(
         server.scene.set_up_direction("+z")
         server.scene.add_grid("/floor", width=2.0, height=2.0, position=(0.0, 0.0, -0.75))
         bodies = list(range(1, model.nbody))
-        frames = _add_bodies(
+        frames = add_bodies(
             server.scene, model, meshes, "", (xpos[0], xquat[0]), bodies, opacity=None
         )
         moving = moving_bodies(model)

@@ -10,7 +10,6 @@ newest request in the `TeleopDriver` (no blocking work on viser's event loop).
 from __future__ import annotations
 
 import logging
-import threading
 from collections.abc import Callable
 
 import mujoco
@@ -19,6 +18,7 @@ import viser
 
 from app.access import Gate
 from app.policy_runtime import InstructionRefused, PolicyRuntime
+from app.refresh import RefreshLoop
 from app.roles import Right
 from app.sim_thread import SimThread
 from app.teleop import TeleopDriver
@@ -70,15 +70,13 @@ class TeleopPanel:
         self.server, self.sim, self.runtime, self.driver = server, sim, runtime, driver
         self.gate = gate or Gate.open(server)
         self._last_instruction, self._notify = last_instruction, notify
-        self.period = 1.0 / rate_hz  # [s]
         self.fk = TcpFK(sim.env.model)
         self.dragging = False
         self.drags = 0  # drags started (for tests and the status line)
         self._drag_client: int | None = None
         self._resume = ""  # the instruction that was running when a person took over
-        self._halt = threading.Event()
         self._build()
-        self._thread = threading.Thread(target=self._run, name="teleop-panel", daemon=True)
+        self._loop = RefreshLoop("teleop-panel", rate_hz, self.refresh)
 
     # ---- GUI -------------------------------------------------------------------------------------
     def _build(self) -> None:
@@ -189,17 +187,10 @@ class TeleopPanel:
 
     # ---- refresh ---------------------------------------------------------------------------------
     def start(self) -> None:
-        self._thread.start()
+        self._loop.start()
 
     def stop(self) -> None:
-        self._halt.set()
-
-    def _run(self) -> None:
-        while not self._halt.wait(self.period):
-            try:
-                self.refresh()
-            except Exception:
-                log.exception("teleop panel refresh failed")
+        self._loop.stop()
 
     def refresh(self) -> None:
         """Keep the gizmo at the TCP while nobody drags it, and the gripper slider in sync."""

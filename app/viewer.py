@@ -11,6 +11,7 @@ import threading
 import time
 
 import mujoco
+import numpy as np
 import viser
 
 from app.scene_meshes import BodyMesh, body_meshes, moving_bodies
@@ -19,6 +20,38 @@ from app.sim_thread import SimThread
 
 def node_name(body: str) -> str:
     return "/world/" + body.replace("/", ".")
+
+
+def add_bodies(
+    scene: viser.SceneApi,
+    model: mujoco.MjModel,
+    meshes: list[BodyMesh],
+    root: str,
+    pose0: tuple[np.ndarray, np.ndarray],
+    bodies: list[int],
+    opacity: float | None,
+) -> dict[int, viser.FrameHandle]:
+    """Frames `root + node_name(body)` at `pose0` = (xpos (nbody, 3) [m], xquat (nbody, 4)
+    wxyz), each with its meshes, for `bodies`; the world's static geoms too when `opacity` is
+    None (the live scene), not for a see-through copy (`opacity` in 0..1, the review ghost)."""
+    frames = {}
+    for b in bodies:
+        name = root + node_name(model.body(b).name)
+        frames[b] = scene.add_frame(name, show_axes=False, position=pose0[0][b], wxyz=pose0[1][b])
+    for i, m in enumerate(meshes):
+        if m.body_id not in frames and not (m.body_id == 0 and opacity is None):
+            continue
+        parent = root + ("/world/static" if m.body_id == 0 else node_name(m.body))
+        r, g, b, a = m.rgba
+        scene.add_mesh_simple(
+            f"{parent}/mesh{i}",
+            m.vertices,
+            m.faces,
+            color=(int(255 * r), int(255 * g), int(255 * b)),
+            opacity=opacity if opacity is not None else (a if a < 1.0 else None),
+            flat_shading=False,
+        )
+    return frames
 
 
 class SceneStreamer:
@@ -45,28 +78,10 @@ class SceneStreamer:
         scene.set_up_direction("+z")
         scene.add_grid("/floor", width=2.0, height=2.0, position=(0.0, 0.0, -0.75))
         snap = self.sim.latest()
-        for b in range(1, model.nbody):
-            name = model.body(b).name
-            self._frames[b] = scene.add_frame(
-                node_name(name),
-                show_axes=False,
-                position=snap.xpos[b],
-                wxyz=snap.xquat[b],
-            )
-        for i, m in enumerate(self.meshes):
-            if m.body_id == 0:  # world geoms (zones) are static
-                parent = "/world/static"
-            else:
-                parent = node_name(m.body)
-            r, g, b, a = m.rgba
-            scene.add_mesh_simple(
-                f"{parent}/mesh{i}",
-                m.vertices,
-                m.faces,
-                color=(int(255 * r), int(255 * g), int(255 * b)),
-                opacity=a if a < 1.0 else None,
-                flat_shading=False,
-            )
+        bodies = list(range(1, model.nbody))
+        self._frames = add_bodies(
+            scene, model, self.meshes, "", (snap.xpos, snap.xquat), bodies, None
+        )
 
     def start(self) -> None:
         self._thread.start()
