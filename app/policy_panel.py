@@ -219,10 +219,12 @@ class PolicyPanel:
             self.gauge.content = gauge_html(st.queue_size, st.chunk_size, st.threshold, st.state)
             lat = "–" if np.isnan(st.latency_mean_s) else f"{1e3 * st.latency_mean_s:.0f} ms"
             p95 = "–" if np.isnan(st.latency_p95_s) else f"{1e3 * st.latency_p95_s:.0f} ms"
+            speed = getattr(self.runtime.policy, "speed_status", None)  # SmolVLA: fast path
             self.counters.content = (
                 f"chunks received **{st.chunks_received}** · latency mean **{lat}**, "
                 f"p95 **{p95}** · idle ticks **{st.idle_ticks}** · overlaps aggregated "
                 f"**{st.overlaps_aggregated}** · policy **{self.runtime.policy.name}**"
+                + (f" · inference: {speed()}" if callable(speed) else "")
             )
             if st.state == "error" and st.error != self._last_error:
                 self.message.content = f"**Policy error, the arm holds:** {st.error_line}"

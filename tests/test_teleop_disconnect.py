@@ -1,9 +1,13 @@
 """Disconnects over viser's real protocol: a browser that leaves while another drags the gizmo
-changes nothing; the dragging browser leaving drops its target at once."""
+changes nothing; the dragging browser leaving drops its target at once; a stalled browser does
+not slow the others."""
 
 from __future__ import annotations
 
+import threading
 import time
+
+import numpy as np
 
 from app.headless_client import ClientPlan, GizmoDrag, HeadlessClients
 from app.playground import Playground
@@ -46,3 +50,40 @@ def test_only_the_dragging_browser_leaving_drops_the_target(playground: Playgrou
     _wait(lambda: not app.teleop_panel.dragging, 30, "the drag to end with its browser")
     _wait(lambda: not app.teleop.status().following, 10, "the stale target dropped")
     assert not dragger.stats[0].errors
+
+
+def test_a_stalled_browser_does_not_slow_the_others(playground: Playground) -> None:
+    """One tab stops reading its socket (frozen, or on a slow link): the others keep their rate,
+    because viser sends each browser the newest state at the pace it reads."""
+    app = playground
+    home = app.sim.latest().target
+    moving = threading.Event()
+
+    def sweep() -> None:  # keep the arm moving, so every tick has new poses to stream
+        t0 = time.perf_counter()
+        while not moving.is_set():
+            target = home.copy()
+            target[0] += 20.0 * np.sin(2.0 * np.pi * (time.perf_counter() - t0) / 3.0)  # [deg]
+            app.joints.set(target)
+            time.sleep(0.02)
+
+    sweeper = threading.Thread(target=sweep, daemon=True)
+    sweeper.start()
+    clients = HeadlessClients(app.port, 2, plans=[ClientPlan(stall=(1e6, 1e6 - 5.0))])
+    try:
+        assert clients.wait_first_frames()
+        stalled, normal = clients.stats
+        time.sleep(1.0)
+        f0, t0 = normal.frames, time.perf_counter()
+        time.sleep(3.0)  # both read (the stall starts 5 s after connecting)
+        before = (normal.frames - f0) / (time.perf_counter() - t0)  # [frames/s]
+        _wait(lambda: stalled.stalled, 10, "the stall to begin")
+        s1, f1, t1 = stalled.frames, normal.frames, time.perf_counter()
+        time.sleep(5.0)
+        during = (normal.frames - f1) / (time.perf_counter() - t1)
+        assert stalled.frames == s1  # it really read nothing
+        assert before > 5.0 and during > 0.6 * before, (before, during)
+        assert not normal.errors and not stalled.errors
+    finally:
+        moving.set()
+        clients.close()
