@@ -1,7 +1,9 @@
-"""Take the README screenshot from the real app in Debian Chromium: start the playground, run an
-instruction with some added latency so the queue and the planned path show, and save a PNG.
+"""Take the README screenshots from the real app in Debian Chromium: start the playground, run an
+instruction with some added latency so the queue and the planned path show, and save a PNG;
+with `--classroom`, roles on: one browser requests control and runs the instruction, and the
+screenshot is what a second (watching) browser sees.
 
-Run: `.venv/bin/python scripts/screenshot.py [--out docs/screenshot.png]`.
+Run: `.venv/bin/python scripts/screenshot.py [--out docs/screenshot.png] [--classroom]`.
 """
 
 from __future__ import annotations
@@ -14,7 +16,34 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from app.playground import Playground, ServeConfig  # noqa: E402
-from tests.browser import browser_page, close_notifications, gui_input  # noqa: E402
+from tests.browser import (  # noqa: E402
+    browser_page,
+    browser_pages,
+    close_notifications,
+    gui_input,
+    wait_until,
+)
+
+
+def classroom(args: argparse.Namespace) -> None:
+    app = Playground(ServeConfig(port=0, seed=3, teacher_passcode="4321"))
+    app.start()
+    try:
+        app.runtime.set_latency(args.latency)
+        with browser_pages(f"http://127.0.0.1:{app.port}", 2, 1400, 900) as (driver, watcher):
+            driver.get_by_role("button", name="Request control").click(force=True)
+            wait_until(lambda: app.access.driver is not None, 60, "the seat taken")
+            gui_input(driver, "Instruction").fill(args.instruction)
+            driver.keyboard.press("Enter")
+            wait_until(lambda: "driving now: browser" in watcher.inner_text("body"), 60, "it")
+            time.sleep(args.wait)
+            close_notifications(watcher)
+            time.sleep(0.5)
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            watcher.screenshot(path=str(args.out))
+            print(f"wrote {args.out}")
+    finally:
+        app.stop()
 
 
 def main() -> None:
@@ -23,7 +52,11 @@ def main() -> None:
     ap.add_argument("--instruction", default="put the red cube in the bin")
     ap.add_argument("--latency", type=float, default=0.5, help="added latency [s] per chunk")
     ap.add_argument("--wait", type=float, default=2.0, help="seconds after Run")
+    ap.add_argument("--classroom", action="store_true", help="a watching browser, roles on")
     args = ap.parse_args()
+    if args.classroom:
+        classroom(args)
+        return
     app = Playground(ServeConfig(port=0, seed=3))
     app.start()
     try:
