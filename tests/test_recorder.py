@@ -77,6 +77,9 @@ def test_two_episodes_through_the_ui_path_load_in_lerobot(playground: Playground
     assert not np.allclose(first.actions[0], first.actions[-1])
     (summary,) = list_datasets(data_dir)
     assert (summary.episodes, summary.frames) == (2, 2 * FRAMES + 2)
+    end = time.time() + 30  # the panel's refresh loop shows the saved episode
+    while "| demos | 2 |" not in app.record_panel.table.content and time.time() < end:
+        time.sleep(0.1)
     assert "| demos | 2 |" in app.record_panel.table.content
 
     app.record_panel.export()  # the HTML replay of the last saved episode
