@@ -5,6 +5,8 @@ through `app.rollout.run_episode` (step-locked latency: sim time, not wall clock
 success rate, mean completion time, idle ticks and chunks, next to the single-worker limit of
 `policy.limits`: the predicted idle ticks, and the best possible completion time of each seed
 (its synchronous execution time, i.e. sync time minus sync waiting, plus one latency D / fps).
+The predicted idle ticks are exact for a run of as many actions as the episode executed
+(`policy.limits.predicted_idle_ticks`: the startup and the last, partial chunk included).
 
     .venv/bin/python benchmarks/async_vs_sync.py [--episodes 10] [--workers 2]
 
@@ -32,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from policy.limits import delay_ticks, predicted_idle_fraction
+from policy.limits import delay_ticks, predicted_idle_fraction, predicted_idle_ticks
 
 FPS = 30
 H = 50
@@ -109,7 +111,12 @@ def summarise(runs: list[Run], sync: dict[tuple[str, int], Run]) -> dict[str, fl
         "best_possible_s": best_mean,
         "vs_best": mean_both / best_mean - 1.0 if best else math.nan,
         "idle_ticks": float(np.mean([r.idle_ticks for r in runs])),
-        "predicted_idle_ticks": float(np.mean([frac * (r.ticks - d) for r in runs])),
+        # Exact for a run of that many actions (startup and the last partial chunk included);
+        # the steady-state share of the ticks after the first chunk for comparison.
+        "predicted_idle_ticks": float(
+            np.mean([predicted_idle_ticks(r.ticks - r.waiting_ticks, lat, g, H, FPS) for r in runs])
+        ),
+        "predicted_idle_ticks_steady": float(np.mean([frac * (r.ticks - d) for r in runs])),
         "chunks": float(np.mean([r.chunks for r in runs])),
         "failed_seeds": [r.seed for r in runs if not r.success],
     }

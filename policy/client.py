@@ -3,6 +3,10 @@
 Shared by the live app (with a `ThreadWorker`) and headless eval (with an `InlineWorker`).
 Each `step`: merge the chunks that arrived, request a new chunk from the newest observation
 when `queue / H <= g` and none is in flight, pop the next action (None: hold position).
+A request carries the committed actions too: the queued ones that will execute before its
+answer can arrive (as many as the last answer took ticks, as real-time chunking's inference
+delay). A policy that implements `policy.workers.ContinuingPolicy` continues them instead of
+restarting from the observation, which is stale by the time its chunk executes.
 
 Timesteps in the queue are *action steps*: the index of the action within the run of the
 current instruction, advanced only when an action executes. The policy still sees control
@@ -110,6 +114,7 @@ class AsyncController:
         self._policy_done = False
         self._got_first = False
         self._latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)  # [s]
+        self._delay_ticks: int | None = None  # control ticks the last answer took to arrive
         self._ignored = self._errors = self._idle = self._startup = self._executed = 0
 
     # ---- commands (any thread) ----------------------------------------------------------------
@@ -190,14 +195,14 @@ class AsyncController:
         the worker's `prepare` hook.
         """
         with self._lock:
-            self._receive(self.worker.poll(tick))
+            self._receive(self.worker.poll(tick), tick)
             if self._wants_request():
                 obs = observe(self._queue.instruction)
-                request = InferenceRequest(self._next_id, tick, obs, context)
+                request = InferenceRequest(self._next_id, tick, obs, context, self._committed())
                 self._next_id += 1
                 self._in_flight = (request, self._action_step)
                 self.worker.submit(request)
-                self._receive(self.worker.poll(tick))  # a zero-latency answer executes now
+                self._receive(self.worker.poll(tick), tick)  # a zero-latency answer executes now
             popped = self._queue.pop(self._action_step)
             if popped is not None:
                 self._action_step = popped[0] + 1
@@ -229,6 +234,13 @@ class AsyncController:
         self._queue.clear(self._queue.instruction)
         self._state = "error"
 
+    def _committed(self) -> np.ndarray:
+        """(n, 6): the queued actions from the current action step on that will execute
+        before an answer requested now arrives, judged by the last answer's delay."""
+        steps, actions, _ = self._queue.planned()
+        actions = actions[steps >= self._action_step]
+        return actions[: self._delay_ticks or 0]
+
     def _wants_request(self) -> bool:
         return (
             self._state == "running"
@@ -237,13 +249,14 @@ class AsyncController:
             and self._queue.should_request(self.chunk_size, self._config.threshold)
         )
 
-    def _receive(self, results: list[InferenceResult]) -> None:
+    def _receive(self, results: list[InferenceResult], tick: int) -> None:
         for r in results:
             if self._in_flight is None or r.request_id != self._in_flight[0].request_id:
                 self._ignored += 1  # an answer for a dropped instruction
                 continue
             request, step = self._in_flight
             self._in_flight = None
+            self._delay_ticks = max(0, tick - request.tick)
             if r.error is not None:
                 self._fail(r.error)
                 continue

@@ -13,7 +13,11 @@ few ticks: constant-speed joint lines without an ease-in (a replan from a later 
 same move continues it at the same speed), decelerations that depend on the distance left, a
 jaw that closes or opens from its measured value (a half-done grasp or release is resumed,
 never undone), and holds that state-based phase tests make unnecessary once their purpose
-(the jaw stalled on the cube, the cube let go) is visible in the state.
+(the jaw stalled on the cube, the cube let go) is visible in the state. Later picks are
+planned with the cubes where they will be by then (a cube in the hand at its goal).
+Under latency a replan still starts out of step with the actions executing meanwhile (planned
+from an older state, whose holds and decelerations turned out differently), so `infer_after`
+keeps those committed actions and continues the new plan from where they end.
 Lengths [m], angles [rad] unless named `_deg`, time in control ticks.
 """
 
@@ -73,6 +77,10 @@ class ExpertConfig:
     pos_tol: float = 0.004  # [m] accept an IK solution this close
     near_tol: float = 0.006  # [m] "already there"
     lift_clear_tol: float = 0.02  # [m] xy this far off the cube and low: lift before moving
+    #: [rad] (6 joints) a plan passing this close to the last queued action continues it.
+    continue_tol: float = 0.1
+    #: [ticks] how far out of step with the queue a continuing plan may be found.
+    continue_shift_ticks: int = 15
 
     def __post_init__(self) -> None:
         if not 0 < self.approach_height < 0.2 or self.carry_height <= 0:
@@ -92,6 +100,7 @@ class ScriptedExpert:
     def __init__(self, model: mujoco.MjModel, config: ExpertConfig = ExpertConfig()) -> None:
         self.config = config
         self.ik = ArmIK(model)  # its own MjData, never the env's
+        self._horizon = self.chunk_size  # [ticks] how far the plan of the current call reaches
 
     def reset(self) -> None:
         """Nothing to forget: the expert keeps no plan between chunks."""
@@ -102,10 +111,44 @@ class ScriptedExpert:
         `done` once the task is solved and the arm has backed off. Raises
         `InstructionError` for an instruction it cannot act on."""
         t0 = time.perf_counter()
-        task = parse_instruction(obs.task).build()
-        q = so100_to_sim(obs.state)  # (6,) [rad]
-        path, done = self._plan(task, q, obs.cubes)
+        path, done = self._plan_obs(obs, self.chunk_size)
         actions = sim_to_so100(path.ticks(self.chunk_size))  # (H, 6)
+        return self._chunk(obs, actions, done, t0)
+
+    def infer_after(self, obs: Observation, queued: np.ndarray) -> ActionChunk:
+        """Like `infer`, but continuing `queued` (n, 6) SO-100 units: the actions the robot
+        executes from `obs.timestep` on while this chunk is computed (`ContinuingPolicy`).
+
+        The plan from `obs` is the freshest, but its timeline starts at the observation, and
+        the arm will by then have executed the queue, planned from an older observation
+        whose timing differed (a hold it turned out not to need, a deceleration a later
+        replan skips). Merged by timestep, the two would be spliced out of phase, e.g. the jaw
+        closing above the cube. So the chunk keeps the queued actions and continues the plan
+        from its point nearest the last of them, within `continue_shift_ticks` of the plan's
+        own timing; when none is near (the world changed: a cube moved, a grasp failed), the
+        plan replaces the queue.
+        """
+        t0 = time.perf_counter()
+        cfg = self.config
+        h, n = self.chunk_size, len(queued)
+        if not 0 < n < h:
+            return self.infer(obs)
+        path, done = self._plan_obs(obs, n + h)
+        rows = path.ticks(n + 2 * h)  # (n + 2H, 6) [rad]
+        last = so100_to_sim(np.asarray(queued[-1], dtype=np.float64))  # (6,) [rad]
+        lo, hi = max(0, n - 1 - cfg.continue_shift_ticks), n + cfg.continue_shift_ticks
+        dist = np.full(n + h, np.inf)  # (n + H,) [rad]
+        dist[lo:hi] = np.linalg.norm(rows[lo:hi] - last, axis=1)
+        # Of equally near points (a hold) the one nearest the plan's own timing: a plan that
+        # agrees with the queue is not shifted, and repeated requests never stretch a hold.
+        ties = np.flatnonzero(dist <= dist.min() + 1e-6)
+        j = int(ties[np.argmin(np.abs(ties - (n - 1)))])
+        if dist[j] > cfg.continue_tol:
+            return self._chunk(obs, sim_to_so100(rows[:h]), done, t0)
+        actions = np.concatenate([queued, sim_to_so100(rows[j + 1 : j + 1 + h - n])])  # (H, 6)
+        return self._chunk(obs, actions, done, t0)
+
+    def _chunk(self, obs: Observation, actions: np.ndarray, done: bool, t0: float) -> ActionChunk:
         return ActionChunk(
             start_timestep=obs.timestep,
             actions=actions,
@@ -113,6 +156,12 @@ class ScriptedExpert:
             timings={"plan": time.perf_counter() - t0},
             done=done,
         )
+
+    def _plan_obs(self, obs: Observation, horizon: int) -> tuple[JointPath, bool]:
+        """The plan from `obs`, at least `horizon` ticks long (or to the end of the task)."""
+        task = parse_instruction(obs.task).build()
+        self._horizon = horizon
+        return self._plan(task, so100_to_sim(obs.state), obs.cubes)
 
     # ---- planning: which phase the state is in -----------------------------------------------
     def _plan(
@@ -129,34 +178,47 @@ class ScriptedExpert:
         cube = cubes[color]
         in_hand = self._in_hand(tcp, R, cube[:3]) and GRIP_SHUT < grip < GRIP_EMPTY_OPEN
         goal, goal_yaw = self._goal(task, color, cubes)
+        pending = [c for c in task.colors if c != color and not task.placed(c, cubes)]
+        retreat = not pending  # else the next pick lifts straight up out of the release
         if in_hand and grip >= GRIP_HELD and np.linalg.norm(cube[:3] - goal) < RELEASE_TOL:
-            self._release(path, tcp)  # half open at the goal: keep opening
+            self._release(path, tcp, retreat)  # half open at the goal: keep opening
         elif in_hand and grip < GRIP_HELD:
-            self._place(path, goal, goal_yaw, cube, tcp, R)
+            self._place(path, goal, goal_yaw, cube, tcp, R, retreat)
         elif isinstance(task, PickPlace) and _in_bin(cube[:2]):
             self._back_off(path, tcp)  # let go above the bin: wait while it drops in
             return path, False
         else:
-            self._pick_and_place(path, task, color, cubes)
+            self._pick_and_place(path, task, color, cubes, retreat)
         # Plan on through the cubes still to do, so that the chunk (and a chunk computed
         # while this one executes) never runs out into a hold that a replan would not repeat.
-        pending = [c for c in task.colors if c != color and not task.placed(c, cubes)]
-        for c in pending:
-            self._pick_and_place(path, task, c, cubes)
+        # Each later pick sees the cubes where they will be by then (the ones before it at
+        # their goals), not where they are now: the grasp yaw avoids its neighbours, and a
+        # cube still in the hand must not count as one, or a replan after its release would
+        # choose another yaw and disagree with the chunk already queued.
+        future = {**cubes, color: np.r_[goal, cube[3:]]}  # colour -> (7,)
+        for i, c in enumerate(pending):
+            self._pick_and_place(path, task, c, future, retreat=i == len(pending) - 1)
+            future[c] = np.r_[self._goal(task, c, future)[0], future[c][3:]]
         if not self._covers_chunk(path):
             tcp, _ = self.ik.forward(path.q)
             self._back_off(path, tcp)
         return path, False
 
     def _covers_chunk(self, path: JointPath) -> bool:
-        """The path is longer than a chunk: planning further would not change the chunk."""
-        return path.duration_s * CONTROL_HZ > self.chunk_size
+        """The path is longer than the horizon (a chunk, or a chunk past the queued actions):
+        planning further would not change the chunk."""
+        return path.duration_s * CONTROL_HZ > self._horizon
 
     def _pick_and_place(
-        self, path: JointPath, task: Task, color: str, cubes: dict[str, np.ndarray]
+        self,
+        path: JointPath,
+        task: Task,
+        color: str,
+        cubes: dict[str, np.ndarray],
+        retreat: bool,
     ) -> None:
-        """Pick cube `color` from where the path ends, then place it, predicting the grasp;
-        stops early once the path covers a chunk."""
+        """Pick cube `color` from where the path ends, then place it, predicting the grasp
+        (`retreat`: rise after the release); stops early once the path covers a chunk."""
         if self._covers_chunk(path):
             return
         cube = cubes[color]
@@ -168,7 +230,7 @@ class ScriptedExpert:
         tcp, R = self.ik.forward(path.q)
         in_hand = np.r_[tcp + R @ GRASP_IN_TCP, cube[3:]]  # (7,) where the grasp holds it
         goal, goal_yaw = self._goal(task, color, cubes)
-        self._place(path, goal, goal_yaw, in_hand, tcp, R)
+        self._place(path, goal, goal_yaw, in_hand, tcp, R, retreat)
 
     # ---- planning: the phases ----------------------------------------------------------------
     def _jaw(self, path: JointPath, grip: float, grip_now: float, extra_ticks: int) -> None:
@@ -193,15 +255,19 @@ class ScriptedExpert:
             self._open(path)
             self._move_to(path, tcp + [0, 0, cfg.carry_height - tcp[2]], None)
 
-    def _release(self, path: JointPath, tcp: np.ndarray) -> None:
-        """Open the jaws from their measured value, let the cube drop free, retreat up."""
+    def _release(self, path: JointPath, tcp: np.ndarray, retreat: bool) -> None:
+        """Open the jaws from their measured value, let the cube drop free, then (`retreat`)
+        rise. Without the retreat the path ends at the release point, where a replan after
+        the release starts too (a retreat that stops would be a deceleration it skips)."""
         self._open(path)
-        self._move_to(path, tcp + [0, 0, self.config.retreat_height], None)
+        if retreat:
+            self._move_to(path, tcp + [0, 0, self.config.retreat_height], None)
 
     def _pick(
         self, path: JointPath, cube: np.ndarray, tcp: np.ndarray, others: tuple[np.ndarray, ...]
     ) -> None:
-        """Above the cube, straight down, close (from the measured jaw), lift."""
+        """Above the cube, straight down, close (from the measured jaw). The lift is
+        `_place`'s, the same one a replan with the cube in the hand makes."""
         cfg = self.config
         yaw = self._grasp_yaw(cube[:3], _yaw(cube[3:]), others)
         quat = fingers_down_quat(yaw)
@@ -227,7 +293,6 @@ class ScriptedExpert:
                 self._descend(path, grasp, quat, above[2], GRIP_OPEN)
             grip = GRIP_OPEN
         self._jaw(path, GRIP_CLOSED, grip, cfg.close_hold_ticks)
-        self._move_to(path, grasp + [0, 0, cfg.carry_height - grasp[2]], quat)
 
     def _place(
         self,
@@ -237,8 +302,9 @@ class ScriptedExpert:
         cube: np.ndarray,
         tcp: np.ndarray,
         R: np.ndarray,
+        retreat: bool,
     ) -> None:
-        """Carry the cube (squeezing) above `goal`, down, open, retreat."""
+        """Lift and carry the cube (squeezing) above `goal`, down, open, (`retreat`) rise."""
         cfg = self.config
         path.q = self._with_grip(path.q, GRIP_CLOSED)  # keep squeezing while carrying
         # Keep the cube where it is in the hand: the cube offset in the TCP frame.
@@ -267,7 +333,7 @@ class ScriptedExpert:
             self._descend(path, tcp_goal, quat, carry[2], None)
             path.hold(cfg.settle_ticks)
         path.q = self._with_grip(path.q, GRIP_STALL)  # open from where the jaw stalled
-        self._release(path, tcp_goal)
+        self._release(path, tcp_goal, retreat)
 
     def _goal(
         self, task: Task, color: str, cubes: dict[str, np.ndarray]

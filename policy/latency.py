@@ -5,7 +5,10 @@ experiments with a slow policy (headless eval emulates latency in sim time inste
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import replace
+
+import numpy as np
 
 from policy.types import ActionChunk, Observation, Policy
 
@@ -24,8 +27,19 @@ class LatencyPolicy:
         self.needs_cubes = policy.needs_cubes
 
     def infer(self, obs: Observation) -> ActionChunk:
+        return self._timed(lambda: self.policy.infer(obs))
+
+    def infer_after(self, obs: Observation, queued: np.ndarray) -> ActionChunk:
+        """Pass the committed prefix on (`policy.workers.ContinuingPolicy`) if the wrapped
+        policy continues queues; otherwise a plain `infer`."""
+        inner = getattr(self.policy, "infer_after", None)
+        if inner is None:
+            return self.infer(obs)
+        return self._timed(lambda: inner(obs, queued))
+
+    def _timed(self, call: Callable[[], ActionChunk]) -> ActionChunk:
         t0 = time.perf_counter()
-        chunk = self.policy.infer(obs)
+        chunk = call()
         remaining = self.latency_s - (time.perf_counter() - t0)
         if remaining > 0:
             time.sleep(remaining)

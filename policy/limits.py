@@ -11,6 +11,20 @@ holds nothing goes stale. Then, in the steady state:
   latency on average, so a fraction 1 - H / (2 D) of ticks is idle;
 - g < 0.5 past the limit (D > q0 = floor(g H)): each cycle executes H - q0 actions in
   H - 2 q0 + D ticks.
+
+A finite run (`predicted_idle_ticks`) is shorter than the steady state suggests: it starts with
+the first chunk's wait (startup, not idle) and a full queue, and it ends part-way through a
+cycle, before that cycle's wait. Exactly, per request k with q_k actions queued (q_0 = 0):
+
+- while the chunk computes, e_k = min(q_k, D) actions execute and D - e_k ticks are idle
+  (k >= 1; none if the run's last action comes within those q_k);
+- on arrival the chunk covers the H steps from the request on, so the queue holds H - e_k;
+- the next request goes out at once if H - e_k <= q0 (q_{k+1} = H - e_k), otherwise after
+  H - e_k - q0 more actions (q_{k+1} = q0).
+
+From q_1 = min(H, q0) (or H at g = 1) the q_k settle within two requests into a cycle of one
+or two requests, which gives the steady-state fractions above; `predicted_idle_ticks` sums
+the recurrence over the chunks of a run of N actions (about N / (H / 2) steps).
 """
 
 from __future__ import annotations
@@ -45,3 +59,32 @@ def predicted_actions_per_s(
 ) -> float:
     """Steady-state actions executed per second of sim time [1/s]."""
     return fps * (1.0 - predicted_idle_fraction(latency_s, threshold, chunk_size, fps))
+
+
+def predicted_idle_ticks(
+    n_actions: int, latency_s: float, threshold: float, chunk_size: int, fps: float
+) -> int:
+    """Idle ticks (queue empty, after the first chunk arrived) of a run that ends with its
+    `n_actions`-th action, by the recurrence in the module docstring."""
+    if n_actions < 0 or chunk_size <= 0 or not 0.0 <= threshold <= 1.0:
+        raise ValueError(f"bad run: {n_actions} actions, H = {chunk_size}, g = {threshold}")
+    h, d = chunk_size, delay_ticks(latency_s, fps)
+    q0 = math.floor(threshold * h + 1e-9)
+    if d == 0:
+        return 0  # every answer executes on the tick it was asked for
+    done = idle = 0
+    q = 0  # queued when request k goes out; request 0's wait is the startup
+    first = True
+    while done < n_actions:
+        e = min(q, d)
+        if not first and done + q < n_actions:
+            idle += d - e  # the queue ran dry before the answer
+        done += e
+        queue = h - e  # on arrival
+        if queue <= q0:
+            q = queue  # the next request goes out at once
+        else:
+            done += queue - q0
+            q = q0
+        first = False
+    return idle

@@ -6,6 +6,13 @@
 
 Both turn an exception in `infer` (NaN actions included: `ActionChunk` refuses them) into an
 error `InferenceResult` carrying the traceback; neither dies of it.
+
+A request also carries the queued actions the robot will execute before its answer can arrive
+(`InferenceRequest.queued`, the committed prefix): the chunk should continue them rather than
+restart from the observation, which is stale by then. A policy that can use them implements
+`ContinuingPolicy` (`infer_after(obs, queued)`, as real-time chunking conditions on the
+committed prefix); any other policy gets `infer(obs)` and the queue merges its chunk by
+timestep as usual.
 """
 
 from __future__ import annotations
@@ -16,7 +23,9 @@ import time
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
 
 from policy.limits import delay_ticks
 from policy.types import ActionChunk, Observation, Policy
@@ -37,6 +46,19 @@ class InferenceRequest:
     tick: int  # control tick it was made at
     obs: Observation
     context: Any = None  # opaque, for the worker's `prepare` hook (e.g. a SimSnapshot)
+    #: (n, 6) SO-100 units: the queued actions for timesteps `obs.timestep .. obs.timestep +
+    #: n - 1`, the ones the robot will execute while the chunk is computed.
+    queued: np.ndarray | None = None
+
+
+@runtime_checkable
+class ContinuingPolicy(Protocol):
+    """A policy that can continue the queued actions instead of restarting from `obs`."""
+
+    def infer_after(self, obs: Observation, queued: np.ndarray) -> ActionChunk:
+        """A chunk from `obs.timestep` on whose first `len(queued)` actions are `queued`
+        (n, 6) SO-100 units, or that disagrees with them only where `obs` says it must."""
+        ...
 
 
 @dataclass(frozen=True)
@@ -69,7 +91,11 @@ def _infer(
     """Run the policy on one request; an exception becomes an error string (and a log line)."""
     try:
         obs = request.obs if prepare is None else prepare(request.obs, request.context)
-        chunk = policy.infer(obs)
+        queued = request.queued
+        if queued is not None and len(queued) and isinstance(policy, ContinuingPolicy):
+            chunk = policy.infer_after(obs, queued)
+        else:
+            chunk = policy.infer(obs)
         if not isinstance(chunk, ActionChunk):
             raise TypeError(f"{policy.name}.infer returned {type(chunk).__name__}, not ActionChunk")
         return chunk, None
@@ -199,6 +225,7 @@ class ThreadWorker:
 
 
 __all__ = [
+    "ContinuingPolicy",
     "InferenceRequest",
     "InferenceResult",
     "InferenceWorker",

@@ -44,6 +44,22 @@ class RampPolicy:
         self.calls.clear()
 
 
+class ContinuingRamp(RampPolicy):
+    """A `ContinuingPolicy`: keeps the committed actions it is given, ramps on from them."""
+
+    name = "continuing"
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.committed: list[int] = []  # len(queued) per infer_after call
+
+    def infer_after(self, obs: Observation, queued: np.ndarray) -> ActionChunk:
+        self.committed.append(len(queued))
+        chunk = self.infer(obs)
+        np.testing.assert_allclose(chunk.actions[: len(queued)], queued)  # on the same ramp
+        return chunk
+
+
 class FailingPolicy(RampPolicy):
     """Raises for the instruction "crash", returns NaN for "nan", ramps otherwise."""
 
@@ -109,6 +125,27 @@ def test_one_request_in_flight() -> None:
     arm.run(c, 1)  # tick 30: the chunk arrives, the next request goes out
     assert len(policy.calls) == 2
     assert [o.timestep for o in policy.calls] == [0, 30]  # each from the newest observation
+
+
+@pytest.mark.parametrize(("latency_s", "g"), [(0.5, 0.7), (0.5, 0.9), (1.5, 0.7), (0.0, 0.9)])
+def test_requests_carry_the_actions_that_execute_before_the_answer(
+    latency_s: float, g: float
+) -> None:
+    """The committed prefix: as many queued actions as the last answer took ticks (or all
+    of them when fewer are queued); none for the first request, nor at zero latency."""
+    arm, policy = Arm(), ContinuingRamp()
+    c = inline(policy, latency_s, g)
+    c.start("pick")
+    executed = arm.run(c, 300)
+    assert executed == list(range(len(executed)))
+    d = delay_ticks(latency_s, FPS)
+    if d == 0:
+        assert policy.committed == []  # nothing executes while a zero-latency answer computes
+        return
+    assert len(policy.calls) == len(policy.committed) + 1  # all but the first continue
+    assert all(0 < n <= d for n in policy.committed)
+    if d <= 50 // 2:  # below the limit the queue always covers the whole delay
+        assert set(policy.committed) == {d}
 
 
 def test_sync_waits_then_executes_every_action() -> None:

@@ -161,3 +161,75 @@ def test_expert_succeeds_under_async_inference(
     r = rollout(env, task, expert, seed=seed, latency_s=0.3, threshold=0.7)
     assert sync.success and r.success and r.idle_ticks == 0
     assert r.time_s <= 1.1 * sync.time_s + 0.3
+
+
+# ---- continuing the queued actions (asynchronous inference) -------------------------------------
+def test_a_queue_the_plan_agrees_with_is_continued_unchanged(
+    env: TabletopEnv, expert: ScriptedExpert
+) -> None:
+    env.reset(0)
+    make_task("sort").initialize_episode(env, np.random.default_rng(0))
+    obs = _observe(env, "sort the cubes by colour")
+    plan = expert.infer(obs).actions  # (50, 6)
+    chunk = expert.infer_after(obs, plan[:24])
+    assert chunk.start_timestep == obs.timestep and chunk.actions.shape == (50, 6)
+    np.testing.assert_allclose(chunk.actions, plan, atol=1e-9)
+
+
+def test_a_queue_ahead_of_the_plan_is_continued_from_where_it_ends(
+    env: TabletopEnv, expert: ScriptedExpert
+) -> None:
+    """The queue was planned from an older state and runs 5 ticks ahead of the new plan: the
+    chunk keeps it and goes on from the plan's point where the queue ends, not 5 ticks back."""
+    env.reset(0)
+    make_task("sort").initialize_episode(env, np.random.default_rng(0))
+    obs = _observe(env, "sort the cubes by colour")
+    plan = expert.infer(obs).actions  # (50, 6)
+    chunk = expert.infer_after(obs, plan[5:25])  # (20, 6) queued
+    np.testing.assert_allclose(chunk.actions[:20], plan[5:25])
+    np.testing.assert_allclose(chunk.actions[20:45], plan[25:50], atol=1e-9)
+
+
+def test_a_queue_the_world_contradicts_is_replaced(
+    env: TabletopEnv, expert: ScriptedExpert
+) -> None:
+    env.reset(0)
+    make_task("pick_place", "red").initialize_episode(env, np.random.default_rng(0))
+    obs = _observe(env, "put the red cube in the bin")
+    elsewhere = np.tile(obs.state + np.array([30.0, -20.0, 15.0, 0.0, 40.0, 0.0]), (20, 1))
+    np.testing.assert_allclose(
+        expert.infer_after(obs, elsewhere).actions, expert.infer(obs).actions
+    )
+
+
+def test_sort_under_latency_is_as_fast_as_the_best_schedule(
+    env: TabletopEnv, expert: ScriptedExpert
+) -> None:
+    """At L = 0.8 s (two chunks in flight per grasp) the replans continue the queue instead
+    of splicing out of phase: sort finishes within 5% of the synchronous execution time plus
+    one latency (it took 14.8 s against 10.7 s when chunks were merged out of phase)."""
+    from app.rollout import run_episode as rollout
+
+    task = make_task("sort")
+    sync = rollout(env, task, expert, seed=0, latency_s=0.0, threshold=0.0)
+    r = rollout(env, task, expert, seed=0, latency_s=0.8, threshold=0.7)
+    assert sync.success and r.success and r.idle_ticks == 0
+    assert r.time_s <= 1.05 * (sync.time_s + 0.8)
+
+
+def test_the_app_latency_wrapper_passes_the_queue_on(
+    env: TabletopEnv, expert: ScriptedExpert
+) -> None:
+    """The app's added-latency wrapper continues queues as the expert does (not a plain replan)."""
+    from policy.latency import LatencyPolicy
+    from policy.workers import ContinuingPolicy
+
+    env.reset(0)
+    make_task("sort").initialize_episode(env, np.random.default_rng(0))
+    obs = _observe(env, "sort the cubes by colour")
+    plan = expert.infer(obs).actions
+    slow = LatencyPolicy(expert, 0.01)
+    assert isinstance(slow, ContinuingPolicy)
+    np.testing.assert_allclose(
+        slow.infer_after(obs, plan[5:25]).actions, expert.infer_after(obs, plan[5:25]).actions
+    )
