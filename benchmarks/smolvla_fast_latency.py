@@ -12,6 +12,8 @@ and spread (min..max) [s] over the rounds and the ratio of medians to stock fp32
   before it, sampled from /proc/self/statm every 2 ms.
 - `cpu_ratio_to_stock`: the same ratio from process CPU time (less sensitive to other
   processes taking the cores, though OpenMP spin-waits still count).
+- `load_avg_per_round`: the 1-minute load average after each round (the CPU is shared: read
+  the ratios with it).
 - agreement: rel. error = ||a - a_stock|| / ||a_stock|| (Frobenius over the chunk) of the
   unnormalised actions against stock fp32 for the same `noise` tensor, and the max abs diff
   [SO-100 units].
@@ -52,7 +54,7 @@ from policy.smolvla_offline import (  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "results" / "smolvla_fast_latency.json"
 PAGE = os.sysconf("SC_PAGE_SIZE")
-FAST_VARIANTS = ("fast", "fast-5steps", "fast-3steps", "fast-384", "fast-256")
+FAST_VARIANTS = ("fast-v1", "fast", "fast-5steps", "fast-256")
 
 
 class Split:
@@ -136,7 +138,7 @@ def make_inputs(pre: Any, chunk: int, action_dim: int) -> tuple[dict[str, Any], 
 
 
 def param_mb(policy: Any) -> float:
-    return sum(p.numel() * p.element_size() for p in policy.parameters()) / 2**20
+    return sf.param_bytes(policy) / 2**20  # parameters + packed oneDNN weights
 
 
 def build_variants(
@@ -204,6 +206,8 @@ def run(rounds: int, names: list[str], autocast: bool = True) -> dict[str, Any]:
     split_log: dict[str, list[dict[str, float]]] = {k: [] for k in variants}
     peak: dict[str, int] = dict.fromkeys(variants, 0)
     order = list(variants)
+    load_log: list[float] = []
+    load_at_start = os.getloadavg()
     for r in range(rounds):
         rot = order[r % len(order) :] + order[: r % len(order)]
         for name in rot:
@@ -219,7 +223,8 @@ def run(rounds: int, names: list[str], autocast: bool = True) -> dict[str, Any]:
             split_log[name].append(s)
             peak[name] = max(peak[name], mem.peak - mem.start)
         line = "  ".join(f"{k}={times[k][-1]:.2f}" for k in order)
-        print(f"round {r + 1}/{rounds}: {line}", flush=True)
+        load_log.append(os.getloadavg()[0])
+        print(f"round {r + 1}/{rounds}: {line}  load {load_log[-1]:.1f}", flush=True)
 
     base = statistics.median(times["stock-fp32"])
     results = {}
@@ -245,6 +250,7 @@ def run(rounds: int, names: list[str], autocast: bool = True) -> dict[str, Any]:
             "params_mb": param_mb(pol) if name != "stock-autocast" else param_mb(policy),
             "peak_rss_delta_mb": peak[name] / 2**20,
             "warm_up_s": warm_s.get(name, 0.0),
+            "preset": sf.get_preset(name).summary if name in sf.PRESETS else name,
             **agree[name],
         }
     return {
@@ -253,6 +259,8 @@ def run(rounds: int, names: list[str], autocast: bool = True) -> dict[str, Any]:
         "rounds": rounds,
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cpus, "
         f"torch threads {torch.get_num_threads()}",
+        "load_avg_at_start": load_at_start,
+        "load_avg_per_round": load_log,
         "load_avg_at_end": os.getloadavg(),
         "torch": torch.__version__,
         "process_peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,

@@ -12,6 +12,13 @@ Then `SmolVLAPolicy.from_pretrained` + `make_pre_post_processors(cfg, pretrained
 (3, H, W) in [0, 1]) and the task to the stock pipeline and returns `n_action_steps` absolute
 joint targets [SO-100 units], with timings [s]: `preprocess`, `vision` (the SigLIP encoder),
 `model` (prefix + denoising, vision included), `postprocess`, `total`.
+
+On CPU the backend serves stock lerobot at once and builds the fast path
+(`policy.smolvla_fast`, preset `fast` by default: bf16, oneDNN packed weights, fused SigLIP,
+per-chunk expert cache; <= 1% rel. error vs stock fp32) on a background thread, then switches
+to it (`policy.smolvla_fast_switch.FastSwitch`). `fast=None` keeps stock; `speed_status()` says
+which path serves, in words for the UI. The fast copy holds the weights again in bf16 (about
+1.8 GB more at full size, packed weights included).
 """
 
 from __future__ import annotations
@@ -43,6 +50,7 @@ from policy.checkpoint import (
     resolve_checkpoint,
 )
 from policy.features import ACTION, CAMERAS, STATE
+from policy.smolvla_fast_switch import FastSwitch
 from policy.smolvla_offline import (
     BUILD_VERSION,
     DEFAULT_CACHE,
@@ -55,6 +63,7 @@ from scenes.so100 import so100_limits
 log = logging.getLogger(__name__)
 
 _BUILT_VLM: Final = re.compile(r"smolvlm-(tiny|full)-v(\d+)")
+DEFAULT_FAST: Final = "fast"  # the fast-path preset a CPU backend switches to (None: stock)
 
 
 def _pipeline_stats(pipeline: PolicyProcessorPipeline, step_name: str) -> dict[str, Any] | None:
@@ -106,8 +115,12 @@ class SmolVLABackend:
         postprocessor: PolicyProcessorPipeline,
         camera_keys: dict[str, str],
         name: str,
+        *,
+        fast: str | None = DEFAULT_FAST,
     ) -> None:
-        """`camera_keys`: scene camera -> the checkpoint's image key it feeds."""
+        """`camera_keys`: scene camera -> the checkpoint's image key it feeds. `fast`: a preset
+        name of `policy.smolvla_fast.PRESETS` to build in the background and switch to (CPU
+        only), or None for stock lerobot; an unknown name raises ValueError listing them."""
         self.policy = policy
         self.pre = preprocessor
         self.post = postprocessor
@@ -119,16 +132,38 @@ class SmolVLABackend:
         self._limits = so100_limits()  # (6, 2) SO-100 units
         self._lock = threading.Lock()
         self._vision_s = 0.0
+        self._vision_t0 = 0.0
+        self._timed_thread: int | None = None  # only infer()'s thread times the vision tower
         self.last_clipped_fraction = 0.0  # share of the last chunk's values clipped to limits
         vision = policy.model.vlm_with_expert.get_vlm_model().vision_model
-        vision.register_forward_pre_hook(self._vision_start)
+        vision.register_forward_pre_hook(self._vision_start)  # also fire on the fast copy
         vision.register_forward_hook(self._vision_end)
+        device = str(cfg.device or "cpu")
+        self.fast = FastSwitch(policy, fast, self._warm_up_batch, self._lock, device=device)
+        self.fast.start()
 
     def _vision_start(self, *_: Any) -> None:
-        self._vision_t0 = time.perf_counter()
+        if threading.get_ident() == self._timed_thread:
+            self._vision_t0 = time.perf_counter()
 
     def _vision_end(self, *_: Any) -> None:
-        self._vision_s += time.perf_counter() - self._vision_t0
+        if threading.get_ident() == self._timed_thread:
+            self._vision_s += time.perf_counter() - self._vision_t0
+
+    def _warm_up_batch(self) -> dict[str, Any]:
+        """A preprocessed batch of blank images and a zero state, shaped like `infer`'s."""
+        raw: dict[str, Any] = {STATE: torch.zeros(6), "task": "warm up"}  # SO-100 units
+        for key in self.camera_keys.values():
+            shape = tuple(self.policy.config.input_features[key].shape)  # (3, H, W)
+            raw[key] = torch.full(shape, 0.5)
+        with torch.inference_mode():
+            return self.pre(raw)
+
+    def speed_status(self) -> str:
+        """Which inference path serves, for the UI: "stock (by request)", "stock (fast path
+        warming up: fast)", "fast (fast: bf16, patch matmul, SDPA, ...)", "stock (fast path
+        failed: <reason>)" or "stock (the fast path is for CPU; ...)"."""
+        return self.fast.status()
 
     # ---- loading ------------------------------------------------------------------------
     @classmethod
@@ -139,9 +174,10 @@ class SmolVLABackend:
         scene_cameras: tuple[str, ...] = CAMERAS,
         device: str | None = None,
         name: str | None = None,
+        fast: str | None = DEFAULT_FAST,
     ) -> SmolVLABackend:
         """Load a checkpoint path or Hub id; `CheckpointError` / `CheckpointMismatch` say why
-        not. `device` defaults to cuda when available, else cpu."""
+        not. `device` defaults to cuda when available, else cpu. `fast`: see `__init__`."""
         ckpt = _resolve_spec(spec)
         cfg_dict = read_config(ckpt)
         camera_keys = check_features(cfg_dict, scene_cameras)
@@ -172,7 +208,7 @@ class SmolVLABackend:
         if post_stats is None or ACTION not in post_stats:
             raise CheckpointMismatch(f"{ckpt} (postprocessor) has no stats for '{ACTION}'")
         log.info("loaded %s on %s; cameras %s", ckpt, device, camera_keys)
-        return cls(policy, pre, post, camera_keys, name or str(spec))
+        return cls(policy, pre, post, camera_keys, name or str(spec), fast=fast)
 
     # ---- Policy protocol ----------------------------------------------------------------
     def infer(self, obs: Observation) -> ActionChunk:
@@ -190,9 +226,11 @@ class SmolVLABackend:
             raw[key] = torch.from_numpy(img).permute(2, 0, 1).float() / 255.0  # (3, H, W)
         with self._lock, torch.inference_mode():
             self._vision_s = 0.0
+            self._timed_thread = threading.get_ident()
             batch = self.pre(raw)
             t1 = time.perf_counter()
-            chunk = self.policy.predict_action_chunk(batch)  # (1, chunk_size, 6) normalized
+            runner = self.fast.policy  # stock until the fast path serves
+            chunk = runner.predict_action_chunk(batch)  # (1, chunk_size, 6) normalized
             t2 = time.perf_counter()
             out = self.post(chunk)
             vision_s = self._vision_s
@@ -213,7 +251,9 @@ class SmolVLABackend:
 
     def reset(self) -> None:
         """Forget lerobot's internal queues (call per episode)."""
-        self.policy.reset()
+        with self._lock:
+            self.policy.reset()
+            self.fast.reset()
 
 
 def tiny_checkpoint(cache_dir: str | Path | None = None) -> Path:
@@ -231,11 +271,16 @@ def tiny_checkpoint(cache_dir: str | Path | None = None) -> Path:
 
 
 def load_policy_spec(
-    spec: str, model: mujoco.MjModel, *, cache_dir: str | Path | None = None
+    spec: str,
+    model: mujoco.MjModel,
+    *,
+    cache_dir: str | Path | None = None,
+    fast: str | None = DEFAULT_FAST,
 ) -> Policy:
     """`scripted`, `tiny`, a checkpoint path or a Hub id -> a `Policy` for the scene `model`.
 
-    The cameras the checkpoint needs must exist in `model`; errors name the problem.
+    The cameras the checkpoint needs must exist in `model`; errors name the problem. `fast`:
+    the SmolVLA fast-path preset (see `SmolVLABackend`), None for stock.
     """
     if spec == "scripted":
         from policy.expert import ScriptedExpert
@@ -245,11 +290,14 @@ def load_policy_spec(
         c for c in CAMERAS if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, c) >= 0
     )
     if spec == "tiny":
-        return SmolVLABackend.load(tiny_checkpoint(cache_dir), scene_cameras=cameras, name="tiny")
-    return SmolVLABackend.load(spec, scene_cameras=cameras)
+        return SmolVLABackend.load(
+            tiny_checkpoint(cache_dir), scene_cameras=cameras, name="tiny", fast=fast
+        )
+    return SmolVLABackend.load(spec, scene_cameras=cameras, fast=fast)
 
 
 __all__ = [
+    "DEFAULT_FAST",
     "CheckpointError",
     "CheckpointMismatch",
     "SmolVLABackend",

@@ -1,15 +1,21 @@
 """The SmolVLA backend: a tiny offline checkpoint predicts SO-100 chunks; checkpoints that do not
-fit the scene, or are malformed, are refused with a message naming the problem."""
+fit the scene, or are malformed, are refused with a message naming the problem; on CPU it serves
+stock at once and switches to the fast path once that is warm, or says why it stays stock."""
 
 from __future__ import annotations
 
 import json
+import logging
 import shutil
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
+from policy import smolvla_fast as sf
 from policy.checkpoint import CheckpointError, CheckpointMismatch, resolve_checkpoint
 from policy.smolvla_backend import SmolVLABackend, load_policy_spec
 from policy.smolvla_offline import build_random_pretrained
@@ -147,3 +153,70 @@ def test_run_dir_layouts_resolve(tiny_ckpt: Path, tmp_path: Path) -> None:
     assert resolve_checkpoint(run) == last
     assert resolve_checkpoint(last) == last
     assert resolve_checkpoint(pm.parent) == pm
+
+
+def _rel(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.linalg.norm(a - b) / np.linalg.norm(b))
+
+
+def test_stock_serves_at_once_while_the_fast_path_warms_up(
+    tiny_ckpt: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    release = threading.Event()
+    accelerate = sf.accelerate
+
+    def held_accelerate(policy, preset):  # the warm-up thread waits here until released
+        assert release.wait(120)
+        return accelerate(policy, preset)
+
+    monkeypatch.setattr(sf, "accelerate", held_accelerate)
+    t0 = time.perf_counter()
+    backend = SmolVLABackend.load(tiny_ckpt)  # fast="fast" is the default on CPU
+    assert backend.speed_status() == "stock (fast path warming up: fast)"
+    torch.manual_seed(0)
+    stock = backend.infer(_obs(3))
+    assert time.perf_counter() - t0 < 60  # served without waiting for the fast path
+    assert stock.actions.shape == (50, 6) and stock.timings["vision"] > 0
+    assert backend.speed_status().startswith("stock (fast path warming up")
+    release.set()
+    assert backend.fast.wait(timeout=120), backend.speed_status()
+    assert backend.speed_status().startswith("fast (fast: bf16, ")
+    assert backend.fast.rel_error is not None and backend.fast.rel_error < 0.01
+    assert backend.fast.warm_up_s is not None and backend.fast.warm_up_s > 0
+    torch.manual_seed(0)  # the same noise as the stock chunk
+    fast = backend.infer(_obs(3))
+    assert _rel(fast.actions, stock.actions) < 0.01
+    assert 0 < fast.timings["vision"] < fast.timings["total"]
+    assert backend.fast.policy is not backend.policy  # the bf16 copy serves
+    assert next(backend.policy.parameters()).dtype == torch.float32  # stock untouched
+    backend.reset()
+
+
+def test_stock_is_one_flag_away(cache: Path) -> None:
+    from scenes.env import TabletopEnv
+
+    backend = load_policy_spec("tiny", TabletopEnv().model, cache_dir=cache, fast=None)
+    assert backend.speed_status() == "stock (by request)"
+    assert backend.fast.start() is None and backend.fast.policy is backend.policy
+    assert backend.infer(_obs()).actions.shape == (50, 6)
+
+
+def test_a_failing_fast_path_stays_stock_and_says_why(
+    tiny_ckpt: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    changed = (*sf.EXPECTED["expert_cache"], sf.Expect("model.vlm_with_expert.fused_kv_cache"))
+    monkeypatch.setitem(sf.EXPECTED, "expert_cache", changed)
+    with caplog.at_level(logging.WARNING, logger="policy.smolvla_fast_switch"):
+        backend = SmolVLABackend.load(tiny_ckpt)
+        assert not backend.fast.wait(timeout=120)
+    status = backend.speed_status()
+    assert status.startswith("stock (fast path failed: [expert_cache]"), status
+    assert "fused_kv_cache" in status
+    assert any("stock serves" in r.getMessage() for r in caplog.records)
+    assert backend.fast.policy is backend.policy
+    assert backend.infer(_obs()).actions.shape == (50, 6)
+
+
+def test_an_unknown_fast_preset_lists_the_valid_ones(tiny_ckpt: Path) -> None:
+    with pytest.raises(ValueError, match="fast-5steps"):
+        SmolVLABackend.load(tiny_ckpt, fast="fastest")

@@ -20,6 +20,10 @@ import torch
 
 from policy import smolvla_fast as sf
 from policy.features import CAMERAS, STATE, image_key
+from policy.smolvla_fast import PackedLinear
+from policy.smolvla_fast_adapters import few_threads
+from policy.smolvla_fast_expert import ExpertStep
+from policy.smolvla_fast_packed import fuse_vision_layers
 from policy.smolvla_offline import build_smolvlm_dir, make_random_policy, make_smolvla_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -58,7 +62,7 @@ def test_pinned_version_matches_the_lock() -> None:
     assert sf.check_version() is None
 
 
-@pytest.mark.parametrize("preset", ["fast", "fast-vbatch"])
+@pytest.mark.parametrize("preset", ["fast", "fast-v1"])
 def test_fast_matches_stock_fp32_within_1_percent(tiny: Any, preset: str) -> None:
     policy, _, post, batch, noise = tiny
     stock = _actions(post, _run(policy, batch, noise))
@@ -78,15 +82,21 @@ def test_adapters_attach(tiny: Any) -> None:
     handle = sf.accelerate(tiny[0], "fast")
     fast = handle.fast
     vwe = fast.model.vlm_with_expert
-    assert vwe.vlm.model.vision_model.embeddings.patch_embedding.__class__ is sf.PatchLinear
+    vision = vwe.vlm.model.vision_model
+    assert vision.embeddings.patch_embedding.__class__ is sf.PatchLinear
     assert vwe.get_attention_interface().__name__ == "attend"
     assert fast.model.action_out_proj.weight.dtype == torch.float32
-    assert fast.model.state_proj.weight.dtype == torch.bfloat16
+    assert type(fast.model.action_out_proj) is torch.nn.Linear  # fp32, not packed
+    assert type(fast.model.state_proj) is sf.PackedLinear
+    assert type(vwe.vlm.model.text_model.layers[0].self_attn.q_proj) is sf.PackedLinear
+    assert all("forward" in vars(layer) for layer in vision.encoder.layers)  # fused SigLIP
+    assert isinstance(fast.model.denoise_step.__wrapped__, ExpertStep)  # in few_threads(1)
+    assert sf.param_bytes(fast) > 0
 
 
 def test_vision_batch_makes_one_siglip_call_for_both_cameras(tiny: Any) -> None:
     policy, _, _, batch, noise = tiny
-    handle = sf.accelerate(policy, "fast-vbatch")
+    handle = sf.accelerate(policy, "fast")
     vision = handle.fast.model.vlm_with_expert.vlm.model.vision_model
     batches: list[int] = []
     hook = vision.register_forward_pre_hook(
@@ -98,6 +108,51 @@ def test_vision_batch_makes_one_siglip_call_for_both_cameras(tiny: Any) -> None:
         hook.remove()
     assert batches == [len(CAMERAS)]
     assert "embed_image" not in vars(handle.fast.model.vlm_with_expert)  # class method again
+
+
+def test_packed_linear_is_the_linear() -> None:
+    lin = torch.nn.Linear(48, 40).to(torch.bfloat16)
+    x = torch.randn(2, 7, 48)  # fp32 in: cast like the bf16 hook does
+    with torch.inference_mode():
+        torch.testing.assert_close(
+            PackedLinear(lin, 7)(x), lin(x.bfloat16()), rtol=1.6e-2, atol=1e-2
+        )
+
+
+def test_fused_siglip_layer_is_the_layer(tiny: Any) -> None:
+    fast = sf.accelerate(tiny[0], "fast-v1").fast  # bf16, unfused
+    layer = fast.model.vlm_with_expert.vlm.model.vision_model.encoder.layers[0]
+    x = torch.randn(2, 16, layer.embed_dim, dtype=torch.bfloat16)
+    with torch.inference_mode():
+        ref = layer(x, None).float()
+        fuse_vision_layers(fast.model.vlm_with_expert.vlm.model.vision_model, 32)
+        out = layer(x, None).float()
+    assert "forward" in vars(layer)
+    assert sf.relative_error(out, ref) < 0.01
+
+
+def test_expert_step_projects_the_prefix_once_per_chunk(tiny: Any) -> None:
+    """Cross-attention layers project the prefix K/V once per chunk (lerobot: every step)."""
+    policy, _, post, batch, noise = tiny
+    handle = sf.accelerate(policy, "fast")
+    step = handle.fast.model.denoise_step.__wrapped__
+    cross = [lay for lay in step.layers if lay.cross]
+    assert cross and any(not lay.cross for lay in step.layers)
+    calls: list[int] = []
+    k_proj = cross[0].module.self_attn.k_proj
+    hook = k_proj.register_forward_pre_hook(lambda m, a: calls.append(a[0].shape[1]))
+    try:
+        first = _run(handle, batch, noise)
+        assert len(calls) == 1  # one chunk, num_steps (4) steps
+        second = _run(handle, batch, noise)
+    finally:
+        hook.remove()
+    assert len(calls) == 2  # a new chunk (new KV cache) is projected again
+    assert torch.equal(first, second)
+    # and the step agrees with lerobot's own denoise step on the same bf16 copy
+    del handle.fast.model.denoise_step  # back to lerobot's VLAFlowMatching.denoise_step
+    lerobot_bf16 = _actions(post, _run(handle, batch, noise))
+    assert sf.relative_error(_actions(post, first), lerobot_bf16) < 0.01
 
 
 def test_patch_linear_is_the_conv(tiny: Any) -> None:
@@ -162,13 +217,13 @@ def test_preset_flags_do_what_they_say(tiny: Any, preset: str, steps: int, pad: 
     assert tuple(fast.config.resize_imgs_with_padding) == (pad, pad)
     assert tuple(policy.config.resize_imgs_with_padding) == (64, 64)
     calls: list[int] = []
-    sizes: list[int] = []
+    sizes: list[tuple[int, int]] = []  # (images in the call, side [px])
     model = fast.model
     step = model.denoise_step
     model.denoise_step = lambda **kw: (calls.append(1), step(**kw))[1]
     vision = model.vlm_with_expert.vlm.model.vision_model
     hook = vision.register_forward_pre_hook(
-        lambda m, a, kw: sizes.append(kw["pixel_values"].shape[-1]), with_kwargs=True
+        lambda m, a, kw: sizes.append(tuple(kw["pixel_values"].shape[::3])), with_kwargs=True
     )
     try:
         _run(handle, batch, noise)
@@ -176,7 +231,7 @@ def test_preset_flags_do_what_they_say(tiny: Any, preset: str, steps: int, pad: 
         hook.remove()
         del model.denoise_step
     assert len(calls) == steps
-    assert sizes == [pad] * len(CAMERAS)
+    assert sizes == [(len(CAMERAS), pad)]  # both cameras in one batched call
 
 
 def test_restore_gives_stock_outputs(tiny: Any) -> None:
@@ -201,6 +256,15 @@ def test_unknown_preset_lists_the_valid_ones() -> None:
         sf.get_preset("fastest")
     with pytest.raises(ValueError, match="multiple of 64"):
         sf.FastPreset("bad", image_pad=300)
+    with pytest.raises(ValueError, match="need bf16 and packed_linear"):
+        sf.FastPreset("bad", bf16=True, expert_cache=True)
+
+
+def test_presets_describe_themselves() -> None:
+    assert sf.PRESETS["fast"].equivalent and not sf.PRESETS["fast-5steps"].equivalent
+    assert "per-chunk expert cache" in sf.PRESETS["fast"].summary
+    assert "5 flow steps" in sf.PRESETS["fast-5steps"].summary
+    assert sf.PRESETS["stock"].summary == "stock"
 
 
 def test_warm_up_runs_in_the_background_while_stock_serves(tiny: Any) -> None:
@@ -239,3 +303,23 @@ def test_a_failed_warm_up_stays_stock_and_says_so(tiny: Any) -> None:
         sf.warm_up_async(handle, {"task": "no images"}, lambda h, e: got.append(e)).join(60)
     assert isinstance(got[0], Exception) and not handle.active
     assert "warm-up failed" in handle.fallback_reason
+
+
+def test_few_threads_restores_the_process_setting(tiny: Any) -> None:
+    before = torch.get_num_threads()
+    with few_threads(1):
+        with few_threads(1):
+            assert torch.get_num_threads() == 1
+        assert torch.get_num_threads() == 1
+    assert torch.get_num_threads() == before
+    policy, _, _, batch, noise = tiny
+    handle = sf.accelerate(policy, "fast")
+    seen: list[int] = []
+    hook = handle.fast.model.action_out_proj.register_forward_pre_hook(
+        lambda m, a: seen.append(torch.get_num_threads())
+    )
+    try:
+        _run(handle, batch, noise)
+    finally:
+        hook.remove()
+    assert set(seen) == {1} and torch.get_num_threads() == before
