@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from app.errors import CliError, task_and_episodes
+from app.policies import INFERENCE_HELP
 
 #: Frame rates `--video-fps` accepts: divisors of the 30 Hz control rate [1/s].
 VIDEO_FPS = (30, 15, 10, 6, 5, 3, 2, 1)
@@ -43,6 +44,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--threshold", type=float, default=0.7, help="request when queue/H <= G; 0 = sync"
     )
     p.add_argument("--aggregate", default="weighted_average", help="overlap aggregate function")
+    p.add_argument("--inference", default="fast", metavar="NAME", help=INFERENCE_HELP)
     p.set_defaults(func=run)
 
 
@@ -94,7 +96,12 @@ def run(args: argparse.Namespace) -> int:
     from scenes.tabletop import CONTROL_HZ
 
     env = TabletopEnv()
-    policy = load_policy(args.policy, env.model)
+    policy = load_policy(args.policy, env.model, inference=args.inference)
+    switch = getattr(policy, "fast", None)  # SmolVLA: wait for the fast path, so that every
+    if switch is not None:  # episode runs the same path and results do not depend on timing
+        print(f"warming up SmolVLA's {args.inference} path ...", file=sys.stderr, flush=True)
+        switch.wait(timeout=1800.0)
+        print(f"inference: {policy.speed_status()}", file=sys.stderr, flush=True)
     if args.video is not None:
         args.video.mkdir(parents=True, exist_ok=True)
     stride = CONTROL_HZ // args.video_fps

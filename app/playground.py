@@ -45,6 +45,7 @@ class ServeConfig:
     policy: str = "scripted"  # scripted | tiny | checkpoint path | Hub id
     policy_server: str | None = None  # HOST:PORT of lerobot's policy server
     trust_policy_server: bool = False
+    inference: str = "fast"  # SmolVLA: fast (default) | stock | a preset name
     camera_hz: float = 4.0  # [Hz] UI camera feed rate
     verbose: bool = False  # viser's own logging
     teacher_passcode: str | None = None  # None on loopback: one local user with every right
@@ -63,6 +64,7 @@ class Playground:
             self.env.model,
             policy_server=config.policy_server,
             trust_policy_server=config.trust_policy_server,
+            inference=config.inference,
         )
         self._seed = config.seed
         self.sim = SimThread(self.env, on_event=self.notify)

@@ -5,6 +5,10 @@ weights, for classrooms without weights), a local checkpoint directory (lerobot'
 `pretrained_model` layout, or a training run's output directory), or a Hugging Face Hub id such
 as `lerobot/smolvla_base` (online users only). With `policy_server="HOST:PORT"`, the checkpoint
 is loaded and run by lerobot's own async policy server instead of in this process.
+
+SmolVLA runs lerobot's stock path until our fast path (`policy.smolvla_fast`, the default
+`inference="fast"` on a CPU) has warmed up in the background; `inference="stock"` keeps lerobot's
+own path, and any other preset name picks that preset (see `INFERENCE_HELP`).
 """
 
 from __future__ import annotations
@@ -21,6 +25,11 @@ BUILTIN: Final = {
     "scripted": "the scripted IK expert (privileged: reads the cube poses)",
     "tiny": "a tiny SmolVLA built offline with random weights (for trying the loop)",
 }
+INFERENCE_HELP: Final = (
+    "SmolVLA inference path: fast (default on CPU: bf16, fused, checked within 1%% of stock), "
+    "stock (lerobot's own), or a preset with a measured deviation: fast-5steps, fast-3steps, "
+    "fast-384, fast-256, fast-2threads, fast-v1"
+)
 
 
 def load_policy(
@@ -29,6 +38,7 @@ def load_policy(
     *,
     policy_server: str | None = None,
     trust_policy_server: bool = False,
+    inference: str = "fast",
 ) -> Policy:
     """The policy `spec` for the scene `model`; `CliError` says what went wrong."""
     if policy_server is not None:
@@ -50,8 +60,14 @@ def load_policy(
     from policy.checkpoint import CheckpointError, CheckpointMismatch
     from policy.smolvla_backend import load_policy_spec
 
+    fast = None if inference == "stock" else inference
+    from policy.smolvla_fast import PRESETS
+
+    if fast is not None and fast not in PRESETS:
+        names = ", ".join(PRESETS)
+        raise CliError(f"--inference {inference!r} is not one of: {names}")
     try:
-        return load_policy_spec(spec, model)
+        return load_policy_spec(spec, model, fast=fast)
     except (CheckpointError, CheckpointMismatch) as e:
         raise CliError(f"cannot use policy {spec!r}: {e}") from None
     except Exception as e:  # hub / file errors come in many types; report them, don't hide

@@ -12,6 +12,7 @@ from pathlib import Path
 
 from app.access import resolve_passcode
 from app.errors import CliError
+from app.policies import INFERENCE_HELP
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -31,6 +32,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="allow a non-loopback policy server (its pickles can run code here)",
     )
+    p.add_argument("--inference", default="fast", metavar="NAME", help=INFERENCE_HELP)
     p.add_argument(
         "--teacher-passcode",
         metavar="CODE",
@@ -89,6 +91,7 @@ def run(args: argparse.Namespace) -> int:
             policy=args.policy,
             policy_server=args.policy_server,
             trust_policy_server=args.trust_policy_server,
+            inference=args.inference,
             teacher_passcode=passcode,
             idle_timeout_s=args.idle_timeout,
         )

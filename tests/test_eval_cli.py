@@ -57,6 +57,7 @@ BAD = [
     (["--task", "sort", "--policy", "/nonexistent/checkpoint"], "does not exist"),
     (["--task", "sort", "--instruction", "dance a jig"], "I can: put one cube"),
     (["--task", "sort", "--instruction", "put the red cube in the bin"], "but --task is sort"),
+    (["--task", "sort", "--policy", "tiny", "--inference", "turbo"], "is not one of: stock, fast"),
 ]
 
 
