@@ -65,7 +65,11 @@ class CameraFeed:
                 snap = self.sim.latest()
                 if self.enabled and snap.tick != last_tick:
                     last_tick = snap.tick
-                    self.on_frame(renderer.render(snap.qpos, self.cameras))
+                    images = renderer.render(snap.qpos, self.cameras)
+                    try:
+                        self.on_frame(images)
+                    except Exception:  # showing one frame failed (viser): the feed goes on
+                        log.exception("camera frame not shown")
                     self.frames += 1
                 self._stop.wait(max(0.0, self.period - (time.perf_counter() - t0)))
         except Exception as e:

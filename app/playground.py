@@ -176,12 +176,15 @@ class Playground:
     def notify(self, event: SimEvent) -> None:
         getattr(log, event.level if event.level != "info" else "info")(event.text)
         for client in self.server.get_clients().values():
-            client.add_notification(
-                event.level.capitalize(),
-                event.text,
-                auto_close_seconds=8.0,
-                color=LEVEL_COLOR.get(event.level),
-            )
+            try:  # called from the sim thread too: a failed notice must never stop it
+                client.add_notification(
+                    event.level.capitalize(),
+                    event.text,
+                    auto_close_seconds=8.0,
+                    color=LEVEL_COLOR.get(event.level),
+                )
+            except Exception:
+                log.exception("notification to browser %d failed", client.client_id)
 
     # ---- GUI -----------------------------------------------------------------------------------
     def _build_header(self) -> None:

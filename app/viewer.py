@@ -7,6 +7,7 @@ MuJoCo's `/` in body names replaced by `.` (e.g. `/world/so100.Upper_Arm`).
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 
@@ -16,6 +17,8 @@ import viser
 
 from app.scene_meshes import BodyMesh, body_meshes, moving_bodies
 from app.sim_thread import SimThread
+
+log = logging.getLogger(__name__)
 
 
 def node_name(body: str) -> str:
@@ -106,6 +109,9 @@ class SceneStreamer:
     def _run(self) -> None:
         next_t = time.perf_counter()
         while not self._stop.is_set():
-            self.push()
+            try:
+                self.push()
+            except Exception:  # e.g. viser's thread-unsafe wake-up race: log, keep streaming
+                log.exception("scene stream push failed")
             next_t += self.period
             self._stop.wait(max(0.0, next_t - time.perf_counter()))

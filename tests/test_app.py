@@ -84,3 +84,23 @@ def test_missing_opengl_gets_a_clear_message() -> None:
     )
     assert r.returncode == 2, r.stderr
     assert "OpenGL" in r.stderr and "MUJOCO_GL=egl" in r.stderr
+
+
+def test_a_failing_push_does_not_stop_the_stream(playground: Playground) -> None:
+    """viser's wake-up of its event loop is not thread-safe ("deque mutated during iteration"
+    under 30 browsers): one failed push is logged and the next tick streams again."""
+    streamer = playground.streamer
+    push, failed = streamer.push, []
+
+    def flaky_push() -> None:
+        if not failed:
+            failed.append(True)
+            raise RuntimeError("deque mutated during iteration")
+        push()
+
+    streamer.push = flaky_push  # type: ignore[method-assign]
+    n = streamer.pushes
+    end = time.time() + 20
+    while streamer.pushes < n + 10 and time.time() < end:
+        time.sleep(0.05)
+    assert failed and streamer.pushes >= n + 10  # it went on after the failure
