@@ -220,7 +220,8 @@ def summarise(
         "watcher_frames_per_s_otherwise": float(np.mean(rate[~stalled][1:])) / watchers,
         "stalled_client_frames": samples[-1]["stalled_frames"],
         "teleop_drags": samples[-1]["drags"],
-        "browsers_min": min(s["browsers"] for s in samples),
+        # the last seconds' snapshots are read after the clients began to leave
+        "browsers_min": min(s["browsers"] for s in samples[: max(1, len(samples) - 5)]),
         "errors": errors,
         "samples": samples,
     }
