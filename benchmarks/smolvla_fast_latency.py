@@ -18,7 +18,7 @@ and spread (min..max) [s] over the rounds and the ratio of medians to stock fp32
   unnormalised actions against stock fp32 for the same `noise` tensor, and the max abs diff
   [SO-100 units].
 
-Usage: `python benchmarks/smolvla_fast_latency.py [--rounds 5] [--compile]`.
+Usage: `python benchmarks/smolvla_fast_latency.py [--rounds 5] [--variants fast ...]`.
 """
 
 from __future__ import annotations
@@ -178,7 +178,7 @@ def run(rounds: int, names: list[str], autocast: bool = True) -> dict[str, Any]:
     handles = {k: v[1] for k, v in variants.items() if isinstance(v[1], sf.FastHandle)}
     warm_s: dict[str, float] = {}
     for name, handle in handles.items():
-        warm_s[name] = handle.warm_up(batch)  # compiles for compile presets
+        warm_s[name] = handle.warm_up(batch)
         print(f"warm-up {name}: {warm_s[name]:.1f} s", flush=True)
     splits = {
         k: Split(v[1].fast if isinstance(v[1], sf.FastHandle) else v[1])
@@ -290,12 +290,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--variants", nargs="*", default=list(FAST_VARIANTS))
-    ap.add_argument("--compile", action="store_true", help="add fast-compile (minutes)")
     ap.add_argument("--no-autocast", action="store_true", help="skip the stock-autocast row")
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args()
-    names = list(args.variants) + (["fast-compile"] if args.compile else [])
-    report = run(args.rounds, names, autocast=not args.no_autocast)
+    report = run(args.rounds, list(args.variants), autocast=not args.no_autocast)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=2))
     print(table(report))

@@ -18,8 +18,6 @@ exact). The adapters (`smolvla_fast_adapters`), each switched by a `FastPreset` 
   GELU and residual adds fused into the products.
 - `expert_cache`: the denoise step of `smolvla_fast_expert`: the prefix's expert K/V, masks and
   rotary tables once per chunk instead of once per Euler step, fused expert layers.
-- `compile_vision`, `compile_denoise`: `torch.compile` (tens of seconds per input shape; the
-  handle serves stock until `warm_up` / `warm_up_async` finishes).
 - `num_steps`, `image_pad`: fewer Euler steps or a smaller SigLIP input [px] (not equivalent:
   see each preset's `deviation`).
 
@@ -30,6 +28,18 @@ falls back to stock with a loud `warnings.warn` (and a log line) naming what cha
 Equivalence is measured as relative error ||fast - stock|| / ||stock|| (Frobenius norm over
 the whole chunk) of the *unnormalised* actions against the stock fp32 chunk for the same
 weights, inputs and `noise` tensor.
+
+`torch.compile` was measured and dropped (benchmarks/results/smolvla_fast_latency_compile.json;
+full size, 4 interleaved rounds each, 1-minute load 2.1-2.4). The packed oneDNN ops cannot be
+compiled (Dynamo: `mkldnn._linear_pointwise.binary` has no fake-tensor kernel), so Inductor ran
+on plain bf16 weights. The old `fast-compile` preset (fast-v1 + batched cameras, compiled SigLIP
+encoder and lerobot denoise step) took 257 s to warm up and ran 2.18 s against `fast`'s 1.90 s
+(stock 5.27 s; 0.27% rel. error). `fast` with the SigLIP encoder and the `ExpertStep` expert
+layers compiled on plain weights instead of packed ones took 77 s (SigLIP graph from the cache)
+and ran 2.07 s against 1.56 s (stock 4.89 s; vision 1.16 vs 0.79 s, denoise 0.76 vs 0.61 s;
+0.26%); with Inductor's `freezing` 2.21 s. Every compiled variant was 15-42% slower than `fast`:
+the products dominate, and Inductor's bf16 linears on this CPU are slower than the prepacked
+ones with their fused epilogues.
 """
 
 from __future__ import annotations
@@ -69,8 +79,6 @@ _WORDS: Final = {
     "packed_linear": "packed oneDNN linears",
     "fused_vision": "fused SigLIP",
     "expert_cache": "per-chunk expert cache",
-    "compile_vision": "compiled SigLIP",
-    "compile_denoise": "compiled denoise",
 }
 
 
@@ -86,8 +94,6 @@ class FastPreset:
     packed_linear: bool = False
     fused_vision: bool = False
     expert_cache: bool = False
-    compile_vision: bool = False
-    compile_denoise: bool = False
     num_steps: int | None = None  # Euler flow steps (stock 10)
     image_pad: int | None = None  # square SigLIP input [px] (stock 512)
     small_op_threads: int | None = None  # intra-op threads of the KV fill + denoise (None: all)
@@ -107,13 +113,6 @@ class FastPreset:
             raise ValueError(f"small_op_threads must be >= 1, got {self.small_op_threads}")
         if self.packed_linear and not self.bf16:
             raise ValueError("packed_linear needs bf16")
-        if self.packed_linear and (self.compile_vision or self.compile_denoise):
-            raise ValueError("packed_linear does not combine with torch.compile presets")
-
-    @property
-    def needs_warm_up(self) -> bool:
-        """True when the first call compiles (the handle serves stock until warmed up)."""
-        return self.compile_vision or self.compile_denoise
 
     @property
     def is_stock(self) -> bool:
@@ -153,14 +152,6 @@ PRESETS: Final[dict[str, FastPreset]] = {
     "stock": FastPreset("stock"),
     "fast": replace(_FAST, deviation="0.25% rel. error (equivalent, <= 1%)"),
     "fast-v1": replace(_V1, deviation="0.27% rel. error (equivalent, <= 1%)"),
-    "fast-compile": replace(
-        _V1,
-        name="fast-compile",
-        vision_batch=True,
-        compile_vision=True,
-        compile_denoise=True,
-        deviation="not measured (compiled bf16; tiny smoke run only)",
-    ),
     "fast-2threads": replace(
         _FAST,
         name="fast-2threads",
@@ -239,10 +230,6 @@ def _build_fast(policy: SmolVLAPolicy, preset: FastPreset) -> SmolVLAPolicy:
         ad.use_sdpa(fast)
     if preset.vision_batch:
         ad.use_vision_batch(fast)
-    if preset.compile_vision:
-        ad.use_compile_vision(fast)
-    if preset.compile_denoise:
-        ad.use_compile_denoise(fast)
     if preset.small_op_threads is not None:
         ad.use_small_op_threads(fast, preset.small_op_threads)
     return fast
@@ -299,7 +286,7 @@ class FastHandle:
             return self.policy.predict_action_chunk(dict(batch), noise=noise)
 
     def warm_up(self, example_batch: dict[str, Any]) -> float:
-        """Run the fast copy once on `example_batch` (compiling if the preset does), then
+        """Run the fast copy once on `example_batch` (oneDNN's first-call set-up), then
         activate it; returns the duration [s]. Raises what the fast path raised (stays stock)."""
         if self.fast is None:
             return 0.0
@@ -338,9 +325,8 @@ def _fall_back(policy: SmolVLAPolicy, preset: FastPreset, reason: str) -> FastHa
 def accelerate(policy: SmolVLAPolicy, preset: FastPreset | str = "fast") -> FastHandle:
     """A `FastHandle` for `policy` with `preset` (a `FastPreset` or a name in `PRESETS`).
 
-    The stock policy is not modified. Presets without compilation are active at once; with
-    `compile_vision` / `compile_denoise` the handle serves stock until `warm_up` or
-    `warm_up_async` finishes. When an adapter's expectations fail, it warns
+    The stock policy is not modified; the handle is active at once (`FastSwitch` warms and
+    checks it before it serves). When an adapter's expectations fail, it warns
     (`FastPathWarning`) and the handle serves stock.
     Memory: the copy holds every parameter again (bf16: half the fp32 size).
     """
@@ -358,7 +344,7 @@ def accelerate(policy: SmolVLAPolicy, preset: FastPreset | str = "fast") -> Fast
         fast = _build_fast(policy, preset)
     except Exception as e:  # noqa: BLE001 - reported loudly, stock keeps serving
         return _fall_back(policy, preset, f"building the fast copy failed: {e!r}")
-    return FastHandle(policy, preset, fast, active=not preset.needs_warm_up)
+    return FastHandle(policy, preset, fast, active=True)
 
 
 ReadyCallback = Callable[[FastHandle, BaseException | None], None]
@@ -367,9 +353,9 @@ ReadyCallback = Callable[[FastHandle, BaseException | None], None]
 def warm_up_async(
     handle: FastHandle, example_batch: dict[str, Any], on_ready: ReadyCallback | None = None
 ) -> threading.Thread:
-    """Warm (and compile) the fast path in a daemon thread; returns it at once.
+    """Warm the fast path in a daemon thread; returns it at once.
 
-    Stock serves until the warm-up finishes; then the handle turns active and
+    An inactive handle serves stock until the warm-up finishes; then it turns active and
     `on_ready(handle, None)` is called from the warm-up thread. On failure the handle stays
     stock, the error is logged and warned about, and `on_ready(handle, error)` is called.
     """

@@ -196,16 +196,6 @@ def use_packed(policy: SmolVLAPolicy, fused_vision: bool, expert_cache: bool, pa
     pack_linears(policy, rows, skip)
 
 
-def use_compile_vision(policy: SmolVLAPolicy) -> None:
-    vision = resolve(policy, VISION)
-    vision.encoder = torch.compile(vision.encoder, dynamic=False)
-
-
-def use_compile_denoise(policy: SmolVLAPolicy) -> None:
-    model = policy.model
-    model.denoise_step = torch.compile(model.denoise_step, dynamic=False)
-
-
 def set_num_steps(policy: SmolVLAPolicy, num_steps: int) -> None:
     policy.config.num_steps = int(num_steps)
 

@@ -146,11 +146,6 @@ EXPECTED: dict[str, tuple[Expect, ...]] = {
         Expect(f"{VWE}.forward", params=("attention_mask", "position_ids")),
         Expect("model.denoise_step"),
     ),
-    "compile_vision": (Expect(f"{VISION}.encoder", nn.Module),),
-    "compile_denoise": (
-        Expect("model.sample_actions", source=("self.denoise_step(",)),
-        Expect("model.denoise_step"),
-    ),
     "num_steps": (Expect("model.sample_actions", source=("self.config.num_steps",)),),
     "image_pad": (Expect("prepare_images", source=("self.config.resize_imgs_with_padding",)),),
     "copy": (Expect("config"), Expect("model.config")),

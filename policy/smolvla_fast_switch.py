@@ -130,7 +130,7 @@ class FastSwitch:
                 return
             with self._lock:
                 batch = self._make_batch()
-            handle.warm_up(batch)  # compiles for compile presets
+            handle.warm_up(batch)  # the first chunk on the fast copy (oneDNN set-up)
             self._check(handle, batch)
         except Exception as e:  # noqa: BLE001 - reported (warning, log, status); stock serves
             log.exception("smolvla fast path %s failed; stock serves", self.preset.name)

@@ -269,9 +269,9 @@ def test_presets_describe_themselves() -> None:
 
 def test_warm_up_runs_in_the_background_while_stock_serves(tiny: Any) -> None:
     policy, _, post, batch, noise = tiny
-    deferred = sf.FastPreset("deferred", bf16=True, sdpa=True, compile_denoise=False)
+    deferred = sf.FastPreset("deferred", bf16=True, sdpa=True)
     handle = sf.accelerate(policy, deferred)
-    handle._active = False  # as a compile preset starts: inactive until warm
+    handle._active = False  # as a handle starts that must warm up before it serves
     handle.ready.clear()
     returned = threading.Event()
     got: list[tuple[str, BaseException | None, bool]] = []
