@@ -29,7 +29,7 @@ from lerobot.utils.feature_utils import hw_to_dataset_features
 
 from policy.features import IMAGE_SIZE
 from policy.types import ActionChunk, Observation
-from scenes.so100 import FEATURE_NAMES
+from scenes.so100 import FEATURE_NAMES, so100_limits
 
 
 class UntrustedPeerError(ValueError):
@@ -78,6 +78,7 @@ class LeRobotRemotePolicy:
                 "for a machine you control."
             )
         self.name = f"lerobot-remote:{pretrained}"
+        self._limits = so100_limits()  # (6, 2) SO-100 units
         self.chunk_size = chunk_size
         self.cameras = cameras
         #: scene camera -> the camera name the checkpoint expects (e.g. top -> camera1)
@@ -119,9 +120,10 @@ class LeRobotRemotePolicy:
         actions = np.stack([np.asarray(a.get_action(), dtype=np.float64) for a in timed_actions])
         if actions.shape[1] < 6:
             raise ValueError(f"the served policy outputs {actions.shape[1]} values, not 6")
+        lim = self._limits  # targets beyond the joint range are clipped, as the backend does
         return ActionChunk(
             start_timestep=obs.timestep,
-            actions=actions[:, :6],
+            actions=np.clip(actions[:, :6], lim[:, 0], lim[:, 1]),
             instruction=obs.task,
             timings={"send_s": t_sent - t0, "total_s": time.perf_counter() - t0},
         )

@@ -39,3 +39,23 @@ def chromium() -> None:
 
     if not chromium_available():
         pytest.fail(f"browser tests need Debian Chromium at {CHROMIUM}: apt-get install chromium")
+
+
+@pytest.fixture
+def held_fast_path(monkeypatch: pytest.MonkeyPatch) -> Iterator:
+    """SmolVLA's fast-path warm-up waits until the test sets the returned event (so a test can
+    look at the app while stock serves); released at teardown in any case."""
+    import threading
+
+    from policy import smolvla_fast as sf
+
+    release = threading.Event()
+    accelerate = sf.accelerate
+
+    def held_accelerate(policy, preset):  # the warm-up thread waits here until released
+        assert release.wait(300)
+        return accelerate(policy, preset)
+
+    monkeypatch.setattr(sf, "accelerate", held_accelerate)
+    yield release
+    release.set()

@@ -4,7 +4,6 @@ and an instruction fills the queue gauge and draws the planned path."""
 from __future__ import annotations
 
 import re
-import time
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +19,7 @@ from tests.browser import (
     node_world_position,
     scene_node_names,
 )
+from tests.browser import wait_until as _wait
 
 pytestmark = [pytest.mark.browser, pytest.mark.usefixtures("chromium")]
 
@@ -30,16 +30,6 @@ ARM_NODES = [
     "/world/so100.Fixed_Jaw",
     "/world/so100.Moving_Jaw",
 ]
-
-
-def _wait(predicate, timeout_s: float, what: str):
-    end = time.time() + timeout_s
-    while time.time() < end:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.2)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
 def test_arm_in_scene_moves_on_slider(playground: Playground, artifacts: Path) -> None:

@@ -7,23 +7,13 @@ import threading
 import time
 from pathlib import Path
 
-import pytest
-
 from app.playground import Playground, ServeConfig
-from policy import smolvla_fast as sf
 
 
 def test_warm_up_does_not_block_the_tick_and_shows_in_the_panel(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, held_fast_path: threading.Event
 ) -> None:
-    release = threading.Event()
-    accelerate = sf.accelerate
-
-    def held_accelerate(policy, preset):  # the warm-up thread waits here until released
-        assert release.wait(300)
-        return accelerate(policy, preset)
-
-    monkeypatch.setattr(sf, "accelerate", held_accelerate)
+    release = held_fast_path
     app = Playground(ServeConfig(port=0, data_dir=tmp_path / "data", policy="tiny"))
     app.start()
     try:

@@ -160,16 +160,9 @@ def _rel(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def test_stock_serves_at_once_while_the_fast_path_warms_up(
-    tiny_ckpt: Path, monkeypatch: pytest.MonkeyPatch
+    tiny_ckpt: Path, held_fast_path: threading.Event
 ) -> None:
-    release = threading.Event()
-    accelerate = sf.accelerate
-
-    def held_accelerate(policy, preset):  # the warm-up thread waits here until released
-        assert release.wait(120)
-        return accelerate(policy, preset)
-
-    monkeypatch.setattr(sf, "accelerate", held_accelerate)
+    release = held_fast_path
     t0 = time.perf_counter()
     backend = SmolVLABackend.load(tiny_ckpt)  # fast="fast" is the default on CPU
     assert backend.speed_status() == "stock (fast path warming up: fast)"

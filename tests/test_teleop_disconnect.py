@@ -12,15 +12,7 @@ import numpy as np
 from app.headless_client import ClientPlan, GizmoDrag, HeadlessClients
 from app.playground import Playground
 from app.teleop_panel import GIZMO
-
-
-def _wait(predicate, timeout_s: float, what: str) -> None:
-    end = time.time() + timeout_s
-    while time.time() < end:
-        if predicate():
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+from tests.browser import wait_until as _wait
 
 
 def test_only_the_dragging_browser_leaving_drops_the_target(playground: Playground) -> None:
