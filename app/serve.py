@@ -77,7 +77,10 @@ def run(args: argparse.Namespace) -> int:
     busy = args.port != 0 and _port_busy(args.host, args.port)
     passcode, generated = resolve_passcode(args.host, args.teacher_passcode)
     if passcode is not None and len(passcode) < 4:
-        raise CliError("--teacher-passcode needs at least 4 characters")
+        raise CliError(
+            "the teacher passcode (--teacher-passcode or SMOLVLA_TEACHER_PASSCODE) needs at "
+            "least 4 characters"
+        )
     if not args.idle_timeout > 0:
         raise CliError(f"--idle-timeout must be > 0 seconds, got {args.idle_timeout}")
     from app.playground import Playground, ServeConfig  # heavy imports after arg checks
