@@ -40,3 +40,11 @@ def test_passcode_from_flag_then_environment(monkeypatch: pytest.MonkeyPatch) ->
     assert resolve_passcode("0.0.0.0", "from-flag") == ("from-flag", False)
     assert resolve_passcode("0.0.0.0", None) == ("from-env", False)
     assert resolve_passcode("127.0.0.1", None) == ("from-env", False)  # roles on loopback too
+
+
+def test_a_short_passcode_is_one_clear_line(capsys: pytest.CaptureFixture[str]) -> None:
+    from app.cli import main
+
+    assert main(["serve", "--port", "0", "--teacher-passcode", "ab"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and "at least 4 characters" in err and "\n" not in err
