@@ -94,8 +94,18 @@ def main() -> None:
         r["tick_rate_ratio"] = round(r["tick_rate_hz"] / base["tick_rate_hz"], 3)
     page = page_load()
     print(f"meshes sent once: {base['mesh_bytes'] / 1e6:.2f} MB; page load: {page}")
-    cols = ["clients", "tick_rate_hz", "tick_rate_ratio", "late_ticks", "late_pct", "rtf",
-            "tick_ms_p95", "stream_kbps_per_client", "first_frame_s", "errors"]
+    cols = [
+        "clients",
+        "tick_rate_hz",
+        "tick_rate_ratio",
+        "late_ticks",
+        "late_pct",
+        "rtf",
+        "tick_ms_p95",
+        "stream_kbps_per_client",
+        "first_frame_s",
+        "errors",
+    ]
     print(" | ".join(cols))
     for r in rows:
         print(" | ".join(str(r[c]) for c in cols))
