@@ -163,13 +163,13 @@ class TeleopPanel:
                 self.drags += 1
                 self._drag_client = event.client_id
                 self.take_over()
-            pose = (np.array(event.target.position), np.array(event.target.wxyz))
+            if not self.dragging:
+                return  # a refused drag, or a late update after the drag was dropped
+            self.driver.set_target(np.array(event.target.position), np.array(event.target.wxyz))
             if event.phase == "end":
-                self.driver.set_target(*pose)
                 self.driver.end_drag()
                 self.dragging = False
-            elif self.dragging:
-                self.driver.set_target(*pose)
+                self._drag_client = None
         except Exception as e:
             log.exception("teleop gizmo update failed")
             self._notify("error", f"teleop: {e}")

@@ -79,3 +79,30 @@ def test_a_stalled_browser_does_not_slow_the_others(playground: Playground) -> N
     finally:
         moving.set()
         clients.close()
+
+
+def test_a_spectators_drag_moves_nothing(tmp_path) -> None:
+    """Roles on, teleop active: a watching browser's gizmo drag (start, updates, end) never
+    becomes a target, not even its drop pose."""
+    from app.playground import ServeConfig
+
+    app = Playground(ServeConfig(port=0, data_dir=tmp_path / "data", teacher_passcode="4321"))
+    app.start()
+    try:
+        app.teleop_panel.take_over()  # teleop drives: any accepted target would move the arm
+        time.sleep(0.5)
+        pos, wxyz = app.teleop_panel.fk.pose(app.sim.latest().qpos)
+        away = (float(pos[0]), float(pos[1]) + 0.05, float(pos[2]))
+        drag = GizmoDrag(
+            GIZMO, away, tuple(map(float, wxyz)), offset_s=0.0, drag_s=2.0, rate_hz=100.0
+        )  # the drop pose arrives 10 ms before the end, before the gizmo is put back
+        spectator = HeadlessClients(app.port, 1, plans=[ClientPlan(drag=drag)])
+        try:
+            assert spectator.wait_first_frames()
+            time.sleep(4.0)  # the drag, its end, and then some
+        finally:
+            spectator.close()
+        moved = np.linalg.norm(app.teleop_panel.fk.pose(app.sim.latest().qpos)[0] - pos)
+        assert app.teleop_panel.drags == 0 and moved < 0.005, moved  # [m]
+    finally:
+        app.stop()
