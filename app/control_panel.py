@@ -2,7 +2,7 @@
 and the teacher's passcode unlock, Take control and End turn.
 
 Each browser gets its own folder (`client.gui`), rebuilt on every connect; a disconnect releases
-that browser's seat (and `on_seat_lost` lets the app drop a drag it was holding). A thread
+that browser's seat (the teleop panel drops a drag that browser was holding). A thread
 refreshes every folder's status line at `rate_hz`, which is also when an idle driver's seat is
 seen to expire. With open access (loopback, no passcode) no folder is built: the single local
 user has every right and sees no prompt.
@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import logging
 import threading
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import viser
@@ -50,14 +49,12 @@ class ControlPanel:
         self,
         server: viser.ViserServer,
         gate: Gate,
-        on_seat_lost: Callable[[int], None],
         order: float | None = None,
         rate_hz: float = 2.0,
     ) -> None:
-        """`on_seat_lost(client_id)` runs (on a viser thread) when a browser that was driving
-        disconnects; `order` places the folder among the shared GUI elements."""
+        """`order` places the folder among the shared GUI elements."""
         self.server, self.gate, self.access = server, gate, gate.access
-        self._on_seat_lost, self._order = on_seat_lost, order
+        self._order = order
         self._views: dict[int, _View] = {}
         self._lock = threading.Lock()
         server.on_client_connect(self._connect)
@@ -91,12 +88,9 @@ class ControlPanel:
 
     def _disconnect(self, client: viser.ClientHandle) -> None:
         cid = client.client_id
-        was_driving = self.access.driver == cid
         self.access.disconnect(cid)
         with self._lock:
             self._views.pop(cid, None)
-        if was_driving:
-            self._on_seat_lost(cid)
         self.refresh()
 
     # ---- actions ------------------------------------------------------------------------------

@@ -116,7 +116,7 @@ class FinetunePanel:
 
     def refresh(self, select: str | None = None) -> None:
         """Re-read the datasets, bases and policies under the data dir."""
-        from policy.dataset import list_datasets
+        from policy.dataset_store import list_datasets
 
         ticked = {name: box.value for name, box in self._ds_boxes.items()}
         for box in self._ds_boxes.values():

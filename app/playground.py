@@ -195,7 +195,6 @@ class Playground:
         self.control = ControlPanel(
             self.server,
             self.gate,
-            on_seat_lost=lambda _cid: self.teleop_panel.drop_drag(),
             order=self.status.order + 0.5,  # each browser's Control folder under the status
         )
         reset = gui.add_button("Reset", hint="New seed: cubes placed anew, arm at home")

@@ -22,13 +22,8 @@ from app.refresh import RefreshLoop
 from app.replay import GhostReplay, export_html
 from app.roles import Right
 from app.scene_meshes import BodyMesh
-from policy.dataset import (
-    DatasetNameError,
-    EmptyEpisodeError,
-    list_datasets,
-    trash_dataset,
-    validate_name,
-)
+from policy.dataset import DatasetNameError, EmptyEpisodeError, validate_name
+from policy.dataset_store import list_datasets, trash_dataset
 from policy.features import FPS
 
 log = logging.getLogger(__name__)

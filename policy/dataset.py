@@ -21,13 +21,11 @@ import re
 import shutil
 import time
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Final, NamedTuple
 
 import mujoco
 import numpy as np
-import pyarrow.parquet as pq
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from policy.dataset_journal import EpisodeJournal, WriterLock
@@ -75,18 +73,6 @@ class EpisodeTiming(NamedTuple):
     frames_s: float  # add_frame: validating and staging frames as PNG files
     encode_s: float  # save_episode + finalize: AV1 encoding, parquet, stats, metadata
     total_s: float
-
-
-@dataclass(frozen=True)
-class DatasetSummary:
-    """What `list_datasets` reads from a dataset's `meta/` folder."""
-
-    name: str
-    root: Path
-    episodes: int
-    frames: int
-    tasks: tuple[str, ...]
-    fps: int
 
 
 def validate_name(name: str) -> str:
@@ -364,88 +350,12 @@ def _remove_empty_staging_images(root: Path) -> None:
         shutil.rmtree(images)
 
 
-def recover_dataset(data_dir: str | Path, name: str) -> bool:
-    """Roll back an episode append that a killed writer left half done; True if it did.
-
-    Safe to call any time: a dataset being written by a live writer is left alone. Call it
-    before reading a dataset from another process (e.g. before a finetune job).
-    """
-    root = Path(data_dir) / validate_name(name)
-    lock = WriterLock(root)
-    if not root.exists() or not lock.try_acquire():
-        return False
-    try:
-        return EpisodeJournal(root).recover()
-    finally:
-        lock.release()
-
-
-def _tasks(root: Path) -> tuple[str, ...]:
-    path = root / "meta" / "tasks.parquet"
-    if not path.is_file():
-        return ()
-    table = pq.read_table(path)
-    col = "task" if "task" in table.column_names else "__index_level_0__"
-    return tuple(str(t) for t in table.column(col).to_pylist())
-
-
-def list_datasets(data_dir: str | Path) -> list[DatasetSummary]:
-    """Datasets directly under `data_dir`, by name, read from their `meta/` files only."""
-    base = Path(data_dir)
-    if not base.is_dir():
-        return []
-    out = []
-    for root in sorted(base.iterdir()):
-        info_path = root / "meta" / "info.json"
-        if NAME_PATTERN.fullmatch(root.name) is None or not info_path.is_file():
-            continue
-        recover_dataset(base, root.name)
-        journal = EpisodeJournal(root)
-        if journal.is_open:  # a live writer is appending: report the state before it
-            info_path = journal.dir / "meta" / "info.json"
-        info = json.loads(info_path.read_text())
-        out.append(
-            DatasetSummary(
-                name=root.name,
-                root=root,
-                episodes=int(info["total_episodes"]),
-                frames=int(info["total_frames"]),
-                tasks=_tasks(root),
-                fps=int(info["fps"]),
-            )
-        )
-    return out
-
-
 __all__ = [
     "DatasetNameError",
-    "DatasetSummary",
     "DatasetWriter",
     "EmptyEpisodeError",
     "EpisodeTiming",
     "Frame",
-    "list_datasets",
-    "recover_dataset",
     "repo_id_for",
     "validate_name",
 ]
-
-
-def trash_dataset(data_dir: str | Path, name: str) -> Path:
-    """Move dataset `name` to `data_dir/.trash/<name>-<UTC time>` (recoverable by moving it
-    back) and return the new path. Refuses an invalid name, a missing dataset, or one a writer is
-    appending to right now."""
-    root = Path(data_dir) / validate_name(name)
-    if not (root / "meta" / "info.json").is_file():
-        raise DatasetNameError(f"no dataset named {name!r} in {data_dir}")
-    if EpisodeJournal(root).is_open:
-        raise DatasetNameError(f"dataset {name!r} is being written; try again after the save")
-    stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
-    dest = Path(data_dir) / ".trash" / f"{name}-{stamp}"
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    n = 1
-    while dest.exists():
-        n += 1
-        dest = dest.with_name(f"{name}-{stamp}-{n}")
-    root.rename(dest)
-    return dest

@@ -12,7 +12,7 @@ import pytest
 
 from app.playground import Playground
 from app.teleop_panel import GIZMO
-from policy.dataset import list_datasets
+from policy.dataset_store import list_datasets
 from tests.browser import (
     browser_page,
     close_notifications,

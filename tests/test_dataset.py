@@ -19,10 +19,8 @@ from policy.dataset import (
     DatasetNameError,
     DatasetWriter,
     EmptyEpisodeError,
-    list_datasets,
-    recover_dataset,
-    trash_dataset,
 )
+from policy.dataset_store import list_datasets, recover_dataset, trash_dataset
 from policy.features import ACTION, FPS, IMAGE_SIZE, ROBOT_TYPE, STATE, dataset_features
 from scenes.env import TabletopEnv
 

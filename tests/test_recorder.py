@@ -17,7 +17,8 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from app.playground import Playground
 from app.recorder import RecorderError
 from app.sim_thread import SetPaused
-from policy.dataset import EmptyEpisodeError, list_datasets
+from policy.dataset import EmptyEpisodeError
+from policy.dataset_store import list_datasets
 from policy.features import ACTION, FPS, IMAGE_SIZE, STATE, dataset_features
 
 ROOT = Path(__file__).resolve().parents[1]
