@@ -3,6 +3,12 @@
 The renderer (and its GL context) lives on this feed's own thread. Each frame renders the
 sim's latest snapshot and hands the images to `on_frame`; if offscreen rendering is impossible
 the feed calls `on_error` once with the reason and stops.
+
+While a policy runs, its worker renders the same cameras for every request; `show(images)`
+passes those to `on_frame` too, and the feed renders nothing of its own for `hold_s` [s] after
+each. The browser then shows what the policy saw, and the cores go to inference: at 4 Hz the
+feed's own renders took about half a core (software EGL), which made each full-size SmolVLA
+chunk in the app 35% slower (benchmarks/README.md, "App queue").
 """
 
 from __future__ import annotations
@@ -31,14 +37,18 @@ class CameraFeed:
         cameras: tuple[str, ...] = ("top", "wrist"),
         rate_hz: float = 4.0,
         size: int = 256,  # [px]
+        hold_s: float = 3.0,
     ) -> None:
         self.model, self.sim = model, sim
         self.on_frame, self.on_error = on_frame, on_error
         self.cameras = cameras
         self.period = 1.0 / rate_hz  # [s]
         self.size = size
-        self.frames = 0
+        self.hold_s = hold_s
+        self.frames = 0  # rendered by this feed
+        self.shown = 0  # passed on from `show`
         self.enabled = True
+        self._shown_at = -float("inf")  # time.monotonic() of the last `show` [s]
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="camera-feed", daemon=True)
 
@@ -50,6 +60,18 @@ class CameraFeed:
         self._stop.set()
         if self._thread.is_alive():
             self._thread.join(timeout_s)
+
+    def show(self, images: dict[str, np.ndarray]) -> None:
+        """Show images rendered elsewhere (camera -> image), if they hold all this feed's
+        cameras; the feed's own renders pause for `hold_s`. Any thread."""
+        if not self.enabled or not all(c in images for c in self.cameras):
+            return
+        self._shown_at = time.monotonic()
+        self.on_frame({c: images[c] for c in self.cameras})
+        self.shown += 1
+
+    def _borrowing(self) -> bool:
+        return time.monotonic() - self._shown_at < self.hold_s
 
     def _run(self) -> None:
         try:
@@ -63,7 +85,7 @@ class CameraFeed:
             while not self._stop.is_set():
                 t0 = time.perf_counter()
                 snap = self.sim.latest()
-                if self.enabled and snap.tick != last_tick:
+                if self.enabled and snap.tick != last_tick and not self._borrowing():
                     last_tick = snap.tick
                     images = renderer.render(snap.qpos, self.cameras)
                     try:

@@ -89,7 +89,9 @@ class Playground:
         cam.up = (0.0, 0.0, 1.0)
         cam.near = 0.01
         self.streamer = SceneStreamer(self.server, self.env.model, self.sim)
-        self.runtime = PolicyRuntime(self.env.model, policy, AsyncConfig())
+        self.runtime = PolicyRuntime(
+            self.env.model, policy, AsyncConfig(), on_images=lambda ims: self.cameras.show(ims)
+        )
         self._build_header()
         self.panel = PolicyPanel(
             self.server,

@@ -28,7 +28,7 @@ BUILTIN: Final = {
 INFERENCE_HELP: Final = (
     "SmolVLA inference path: fast (default on CPU: bf16, fused, checked within 1%% of stock), "
     "stock (lerobot's own), or a preset with a measured deviation: fast-5steps, fast-3steps, "
-    "fast-384, fast-256, fast-2threads, fast-v1"
+    "fast-384, fast-256, fast-1thread, fast-2threads, fast-v1"
 )
 
 

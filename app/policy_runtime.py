@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import threading
+from collections.abc import Callable
 
 import mujoco
 import numpy as np
@@ -49,8 +50,17 @@ class PolicyDriver:
 class PolicyRuntime:
     """Owns the policy, its worker thread and the controller; swappable while the app runs."""
 
-    def __init__(self, model: mujoco.MjModel, policy: Policy, config: AsyncConfig) -> None:
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        policy: Policy,
+        config: AsyncConfig,
+        on_images: Callable[[dict[str, np.ndarray]], None] | None = None,
+    ) -> None:
+        """`on_images`: gets the camera images the worker renders for each request (camera ->
+        (H, W, 3) uint8), on the worker thread."""
         self.model = model
+        self.on_images = on_images
         self._lock = threading.Lock()
         self._latency_s = 0.0
         self.policy = policy
@@ -60,7 +70,8 @@ class PolicyRuntime:
 
     def _make_worker(self, policy: Policy) -> ThreadWorker:
         wrapped: Policy = LatencyPolicy(policy, self._latency_s) if self._latency_s else policy
-        return ThreadWorker(wrapped, prepare=SnapshotCameras(self.model, policy.cameras))
+        cameras = SnapshotCameras(self.model, policy.cameras, on_images=self.on_images)
+        return ThreadWorker(wrapped, prepare=cameras)
 
     # ---- instructions ------------------------------------------------------------------------
     def check_instruction(self, text: str) -> str:

@@ -18,6 +18,10 @@ exact). The adapters (`smolvla_fast_adapters`), each switched by a `FastPreset` 
   GELU and residual adds fused into the products.
 - `expert_cache`: the denoise step of `smolvla_fast_expert`: the prefix's expert K/V, masks and
   rotary tables once per chunk instead of once per Euler step, fused expert layers.
+- `adaptive_threads` (`smolvla_fast_threads`): the vision tower, the KV fill and the denoise
+  step each run on 1 thread or on all, whichever it measured faster lately (two threads win on
+  a quiet CPU, one when something else takes a core); `small_op_threads` pins the KV fill and
+  the denoise step instead.
 - `num_steps`, `image_pad`: fewer Euler steps or a smaller SigLIP input [px] (not equivalent:
   see each preset's `deviation`).
 
@@ -58,6 +62,7 @@ from torch import Tensor
 
 from policy import smolvla_fast_adapters as ad
 from policy import smolvla_fast_checks as checks
+from policy import smolvla_fast_threads as threads
 from policy.smolvla_fast_adapters import PatchLinear, make_sdpa_attention
 from policy.smolvla_fast_checks import EXPECTED, PINNED_LEROBOT, Expect, check_version
 from policy.smolvla_fast_packed import PackedLinear, packed_bytes, packing_available
@@ -79,6 +84,7 @@ _WORDS: Final = {
     "packed_linear": "packed oneDNN linears",
     "fused_vision": "fused SigLIP",
     "expert_cache": "per-chunk expert cache",
+    "adaptive_threads": "adaptive threads",
 }
 
 
@@ -97,6 +103,7 @@ class FastPreset:
     num_steps: int | None = None  # Euler flow steps (stock 10)
     image_pad: int | None = None  # square SigLIP input [px] (stock 512)
     small_op_threads: int | None = None  # intra-op threads of the KV fill + denoise (None: all)
+    adaptive_threads: bool = False  # 1 or all threads per phase, whichever measures faster
     deviation: str = "exact (stock)"  # measured rel. error vs stock fp32, full size
 
     def __post_init__(self) -> None:
@@ -111,6 +118,8 @@ class FastPreset:
             raise ValueError("fused_vision / expert_cache need bf16 and packed_linear")
         if self.small_op_threads is not None and self.small_op_threads < 1:
             raise ValueError(f"small_op_threads must be >= 1, got {self.small_op_threads}")
+        if self.adaptive_threads and (self.small_op_threads is not None or not self.expert_cache):
+            raise ValueError("adaptive_threads needs expert_cache and no small_op_threads")
         if self.packed_linear and not self.bf16:
             raise ValueError("packed_linear needs bf16")
 
@@ -145,17 +154,24 @@ _FAST: Final = replace(
     packed_linear=True,
     fused_vision=True,
     expert_cache=True,
-    small_op_threads=1,
+    adaptive_threads=True,
 )
 #: Presets by name; `deviation` is the full-size figure from benchmarks/smolvla_fast_latency.py.
 PRESETS: Final[dict[str, FastPreset]] = {
     "stock": FastPreset("stock"),
     "fast": replace(_FAST, deviation="0.25% rel. error (equivalent, <= 1%)"),
     "fast-v1": replace(_V1, deviation="0.27% rel. error (equivalent, <= 1%)"),
+    "fast-1thread": replace(
+        _FAST,
+        name="fast-1thread",
+        adaptive_threads=False,
+        small_op_threads=1,
+        deviation="0.25% rel. error (equivalent, <= 1%)",
+    ),
     "fast-2threads": replace(
         _FAST,
         name="fast-2threads",
-        small_op_threads=None,
+        adaptive_threads=False,
         deviation="0.24% rel. error (equivalent, <= 1%)",
     ),
     "fast-5steps": replace(
@@ -231,7 +247,9 @@ def _build_fast(policy: SmolVLAPolicy, preset: FastPreset) -> SmolVLAPolicy:
     if preset.vision_batch:
         ad.use_vision_batch(fast)
     if preset.small_op_threads is not None:
-        ad.use_small_op_threads(fast, preset.small_op_threads)
+        threads.use_small_op_threads(fast, preset.small_op_threads)
+    if preset.adaptive_threads:
+        fast.thread_choosers = threads.use_adaptive_threads(fast)
     return fast
 
 

@@ -7,10 +7,7 @@ piece of the copied policy; `smolvla_fast_checks.EXPECTED` lists what each relie
 from __future__ import annotations
 
 import copy
-import functools
-import threading
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from typing import Any
 
 import torch
@@ -202,49 +199,3 @@ def set_num_steps(policy: SmolVLAPolicy, num_steps: int) -> None:
 
 def set_image_pad(policy: SmolVLAPolicy, pad: int) -> None:
     policy.config.resize_imgs_with_padding = (int(pad), int(pad))
-
-
-_threads_lock = threading.Lock()
-_threads_users = 0
-_threads_saved = 0
-
-
-@contextmanager
-def few_threads(n: int) -> Iterator[None]:
-    """Run the body with `n` intra-op threads, then restore the process setting.
-
-    `torch.set_num_threads` is process-wide (while any user is inside, every torch op of the
-    process runs on `n` threads), so nested and concurrent users share one count: the first
-    sets `n`, the last restores what was there before.
-    """
-    global _threads_users, _threads_saved
-    with _threads_lock:
-        if _threads_users == 0:
-            _threads_saved = torch.get_num_threads()
-            torch.set_num_threads(n)
-        _threads_users += 1
-    try:
-        yield
-    finally:
-        with _threads_lock:
-            _threads_users -= 1
-            if _threads_users == 0:
-                torch.set_num_threads(_threads_saved)
-
-
-def use_small_op_threads(policy: SmolVLAPolicy, n: int) -> None:
-    """The KV fill and the denoise steps (small-op bound: OpenMP barriers cost more than a
-    second thread gives, and far more when other work shares the cores) on `n` threads; the
-    vision tower keeps the process setting."""
-    vwe, model = policy.model.vlm_with_expert, policy.model
-
-    def wrap(fn: Callable[..., Any]) -> Callable[..., Any]:
-        @functools.wraps(fn)
-        def call(*args: Any, **kwargs: Any) -> Any:
-            with few_threads(n):
-                return fn(*args, **kwargs)
-
-        return call
-
-    vwe.forward = wrap(vwe.forward)
-    model.denoise_step = wrap(model.denoise_step)

@@ -146,6 +146,12 @@ EXPECTED: dict[str, tuple[Expect, ...]] = {
         Expect(f"{VWE}.forward", params=("attention_mask", "position_ids")),
         Expect("model.denoise_step"),
     ),
+    "adaptive_threads": (
+        Expect(f"{VISION}.forward", params=("pixel_values",)),
+        Expect(f"{VWE}.forward", params=("attention_mask", "position_ids")),
+        Expect("model.denoise_step", params=("prefix_pad_masks", "past_key_values")),
+        Expect("model.sample_actions", source=("past_key_values=past_key_values",)),
+    ),
     "num_steps": (Expect("model.sample_actions", source=("self.config.num_steps",)),),
     "image_pad": (Expect("prepare_images", source=("self.config.resize_imgs_with_padding",)),),
     "copy": (Expect("config"), Expect("model.config")),

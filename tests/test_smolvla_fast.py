@@ -21,9 +21,9 @@ import torch
 from policy import smolvla_fast as sf
 from policy.features import CAMERAS, STATE, image_key
 from policy.smolvla_fast import PackedLinear
-from policy.smolvla_fast_adapters import few_threads
 from policy.smolvla_fast_expert import ExpertStep
 from policy.smolvla_fast_packed import fuse_vision_layers
+from policy.smolvla_fast_threads import ThreadChooser, few_threads
 from policy.smolvla_offline import build_smolvlm_dir, make_random_policy, make_smolvla_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -90,7 +90,7 @@ def test_adapters_attach(tiny: Any) -> None:
     assert type(fast.model.state_proj) is sf.PackedLinear
     assert type(vwe.vlm.model.text_model.layers[0].self_attn.q_proj) is sf.PackedLinear
     assert all("forward" in vars(layer) for layer in vision.encoder.layers)  # fused SigLIP
-    assert isinstance(fast.model.denoise_step.__wrapped__, ExpertStep)  # in few_threads(1)
+    assert isinstance(fast.model.denoise_step.__wrapped__, ExpertStep)  # in a thread chooser
     assert sf.param_bytes(fast) > 0
 
 
@@ -313,7 +313,7 @@ def test_few_threads_restores_the_process_setting(tiny: Any) -> None:
         assert torch.get_num_threads() == 1
     assert torch.get_num_threads() == before
     policy, _, _, batch, noise = tiny
-    handle = sf.accelerate(policy, "fast")
+    handle = sf.accelerate(policy, "fast-1thread")
     seen: list[int] = []
     hook = handle.fast.model.action_out_proj.register_forward_pre_hook(
         lambda m, a: seen.append(torch.get_num_threads())
@@ -323,3 +323,58 @@ def test_few_threads_restores_the_process_setting(tiny: Any) -> None:
     finally:
         hook.remove()
     assert set(seen) == {1} and torch.get_num_threads() == before
+
+
+def test_thread_chooser_tries_both_then_keeps_the_faster_and_reprobes() -> None:
+    c = ThreadChooser("denoise step", many=2, probe_every=4, probe_max=16)
+    times = {2: 0.030, 1: 0.045}  # a quiet CPU: two threads win
+    picks = []
+    for _ in range(40):
+        n = c.pick()
+        picks.append(n)
+        c.record(n, times[n])
+    assert picks[:2] == [2, 1] and c.best == 2
+    probes = [i for i, n in enumerate(picks) if n == 1][1:]
+    assert len(probes) >= 2 and probes[1] - probes[0] > 4  # a losing probe backs off
+    assert "denoise step 2 threads (2: 30 ms, 1: 45 ms)" == c.summary()
+    times = {2: 0.300, 1: 0.060}  # another process takes a core: two threads get 5x slower
+    for _ in range(3):
+        n = c.pick()
+        c.record(n, times[n])
+    assert c.best == 1  # noticed at once from the current choice's own times
+    times = {2: 0.030, 1: 0.045}  # the core is free again: found by a later probe
+    for _ in range(40):
+        n = c.pick()
+        c.record(n, times[n])
+    assert c.best == 2
+
+
+def test_thread_chooser_on_one_thread_has_no_choice() -> None:
+    c = ThreadChooser("vision", many=1)
+    for _ in range(5):
+        assert c.pick() == 1
+        c.record(1, 0.1)
+    assert c.summary() == "vision 1 thread (1: 100 ms)"
+
+
+def test_adaptive_threads_run_each_phase_on_its_chosen_count(tiny: Any) -> None:
+    policy, _, _, batch, noise = tiny
+    before = torch.get_num_threads()
+    handle = sf.accelerate(policy, "fast")
+    choosers = handle.fast.thread_choosers
+    assert [c.name for c in choosers] == ["vision", "KV fill", "denoise step"]
+    seen: list[tuple[int, int]] = []  # (threads in the denoise step, the chooser's pick)
+    denoise = choosers[2]
+    hook = handle.fast.model.action_out_proj.register_forward_pre_hook(
+        lambda m, a: seen.append((torch.get_num_threads(), denoise.pick()))
+    )
+    try:
+        for _ in range(3):
+            _run(handle, batch, noise)
+    finally:
+        hook.remove()
+    assert torch.get_num_threads() == before
+    steps = handle.fast.config.num_steps
+    assert sum(denoise.calls.values()) == 3 * steps - 3  # a chunk's first step is not a sample
+    assert all(c.calls[n] > 0 for c in choosers for n in c.candidates)  # each count was tried
+    assert len(seen) == 3 * steps and all(t == pick for t, pick in seen)

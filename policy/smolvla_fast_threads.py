@@ -1,0 +1,175 @@
+"""Intra-op thread counts of the fast path's phases: fixed, or chosen per call by measured time.
+
+torch's intra-op pool (OpenMP) splits each op across its threads and waits at a barrier for the
+slowest one. On a quiet 2-core CPU two threads are fastest everywhere; when another process,
+the browser or the app's own threads (sim, rendering, UI) take a core, every barrier waits for a
+preempted thread, and the same phase runs 2-4x slower on two threads than on one
+(benchmarks/README.md, "SmolVLA, fast path"). Which count wins depends on the moment, so the
+default fast preset measures instead of guessing:
+
+- `ThreadChooser` keeps, per phase, a running estimate [s] of one call on 1 thread and on all
+  of them; each call runs on the faster, and now and then one call re-tries the other (every
+  `probe_every` calls, doubling while the probe keeps losing, up to `probe_max`), so a change of
+  load is noticed within a few chunks and a losing probe costs one call.
+- `use_adaptive_threads` gives the vision tower, the KV fill and the denoise step one chooser
+  each; `use_small_op_threads` pins the KV fill and the denoise step to `n` threads.
+
+`few_threads(n)` is the process-wide switch both use (`torch.set_num_threads` is per process).
+"""
+
+from __future__ import annotations
+
+import functools
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from typing import Any, Final
+
+import torch
+from lerobot.policies.smolvla import SmolVLAPolicy
+
+from policy.smolvla_fast_checks import VISION, resolve
+
+EWMA: Final = 0.3  # weight of a new sample in the running estimate of the current choice
+
+_threads_lock = threading.Lock()
+_threads_users = 0
+_threads_saved = 0
+
+
+@contextmanager
+def few_threads(n: int) -> Iterator[None]:
+    """Run the body with `n` intra-op threads, then restore the process setting.
+
+    `torch.set_num_threads` is process-wide (while any user is inside, every torch op of the
+    process runs on `n` threads), so nested and concurrent users share one count: the first
+    sets `n`, the last restores what was there before.
+    """
+    global _threads_users, _threads_saved
+    with _threads_lock:
+        if _threads_users == 0:
+            _threads_saved = torch.get_num_threads()
+            torch.set_num_threads(n)
+        _threads_users += 1
+    try:
+        yield
+    finally:
+        with _threads_lock:
+            _threads_users -= 1
+            if _threads_users == 0:
+                torch.set_num_threads(_threads_saved)
+
+
+class ThreadChooser:
+    """Picks 1 or `many` intra-op threads for one phase from the measured call times [s].
+
+    Not thread-safe: one inference at a time (the backend's lock) calls `pick` and `record`.
+    """
+
+    def __init__(self, name: str, many: int, probe_every: int = 8, probe_max: int = 256) -> None:
+        if many < 1 or probe_every < 1 or probe_max < probe_every:
+            raise ValueError(f"bad ThreadChooser({name!r}, {many}, {probe_every}, {probe_max})")
+        self.name = name
+        self.candidates: tuple[int, ...] = (many, 1) if many > 1 else (1,)
+        self.estimate_s: dict[int, float | None] = dict.fromkeys(self.candidates)
+        self.calls = dict.fromkeys(self.candidates, 0)
+        self.probe_every, self.probe_max = probe_every, probe_max
+        self._interval = probe_every
+        self._since_probe = 0
+
+    @property
+    def best(self) -> int:
+        """The count with the lowest estimate (untried counts first)."""
+        for n in self.candidates:
+            if self.estimate_s[n] is None:
+                return n
+        return min(self.candidates, key=lambda n: self.estimate_s[n] or 0.0)
+
+    def pick(self) -> int:
+        """The thread count for the next call: the best, or the other one when a probe is due."""
+        best = self.best
+        if len(self.candidates) > 1 and self._since_probe >= self._interval:
+            return next(n for n in self.candidates if n != best)
+        return best
+
+    def record(self, n: int, seconds: float) -> None:
+        """One call on `n` threads took `seconds`."""
+        best = self.best
+        self.calls[n] += 1
+        old = self.estimate_s[n]
+        if n != best and old is not None:  # a probe: its time replaces the stale estimate
+            self._since_probe = 0
+            won = seconds < (self.estimate_s[best] or float("inf"))
+            self._interval = self.probe_every if won else min(2 * self._interval, self.probe_max)
+            self.estimate_s[n] = seconds
+            return
+        self.estimate_s[n] = seconds if old is None else old + EWMA * (seconds - old)
+        self._since_probe += 1
+
+    def summary(self) -> str:
+        """E.g. "denoise step 2 threads (2: 31 ms, 1: 44 ms)"."""
+        est = self.estimate_s
+        times = ", ".join(f"{n}: {est[n] * 1e3:.0f} ms" for n in self.candidates if est[n])
+        return f"{self.name} {self.best} thread{'s' * (self.best > 1)} ({times or 'untried'})"
+
+
+def _timed(
+    fn: Callable[..., Any], chooser: ThreadChooser, comparable: Callable[..., bool] | None = None
+) -> Callable[..., Any]:
+    """`fn` run under `few_threads(chooser.pick())`, its time recorded when `comparable(...)`
+    (default always): a call that does extra one-off work must not count as a sample."""
+
+    @functools.wraps(fn)
+    def call(*args: Any, **kwargs: Any) -> Any:
+        n = chooser.pick()
+        with few_threads(n):
+            t0 = time.perf_counter()
+            out = fn(*args, **kwargs)
+            dt = time.perf_counter() - t0
+        if comparable is None or comparable(*args, **kwargs):
+            chooser.record(n, dt)
+        return out
+
+    return call
+
+
+def use_adaptive_threads(policy: SmolVLAPolicy) -> list[ThreadChooser]:
+    """A `ThreadChooser` each for the vision tower, the KV fill and the denoise step of
+    `policy` (a fast copy whose denoise step is `ExpertStep`, so the phases never nest)."""
+    many = torch.get_num_threads()
+    model, vwe = policy.model, policy.model.vlm_with_expert
+    vision = resolve(policy, VISION)
+    choosers = [ThreadChooser(name, many) for name in ("vision", "KV fill", "denoise step")]
+    vision.forward = _timed(vision.forward, choosers[0])
+    vwe.forward = _timed(vwe.forward, choosers[1])
+    last_cache: list[Any] = [None]
+
+    def same_chunk(*_: Any, past_key_values: Any = None, **__: Any) -> bool:
+        # the first step of a chunk also builds the per-chunk constants: not a fair sample
+        same = past_key_values is last_cache[0]
+        last_cache[0] = past_key_values
+        return same
+
+    model.denoise_step = _timed(model.denoise_step, choosers[2], same_chunk)
+    return choosers
+
+
+def use_small_op_threads(policy: SmolVLAPolicy, n: int) -> None:
+    """The KV fill and the denoise steps on `n` threads; the vision tower keeps the process
+    setting."""
+    vwe, model = policy.model.vlm_with_expert, policy.model
+
+    def wrap(fn: Callable[..., Any]) -> Callable[..., Any]:
+        @functools.wraps(fn)
+        def call(*args: Any, **kwargs: Any) -> Any:
+            with few_threads(n):
+                return fn(*args, **kwargs)
+
+        return call
+
+    vwe.forward = wrap(vwe.forward)
+    model.denoise_step = wrap(model.denoise_step)
+
+
+__all__ = ["ThreadChooser", "few_threads", "use_adaptive_threads", "use_small_op_threads"]

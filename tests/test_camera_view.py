@@ -1,0 +1,37 @@
+"""The Cameras panel while a camera policy runs: it shows the frames the policy was given, and
+the feed stops rendering the same scene a second time (the cores go to inference)."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from app.playground import Playground, ServeConfig
+from tests.browser import wait_until
+
+
+def test_the_camera_panel_shows_the_policys_own_frames_while_it_runs(tmp_path: Path) -> None:
+    app = Playground(ServeConfig(port=0, data_dir=tmp_path / "data", policy="tiny"))
+    shown: list[np.ndarray] = []
+    show = app.cameras.on_frame
+    app.cameras.on_frame = lambda images: (shown.append(images["top"]), show(images))
+    app.start()
+    try:
+        assert app.runtime.policy.fast.wait(timeout=300), app.runtime.policy.speed_status()
+        wait_until(lambda: app.cameras.frames > 0, 60, "the feed's own first frame (idle)")
+        app.panel._submit(None)  # the Run button, as the local user
+        wait_until(lambda: app.cameras.shown >= 3, 120, "three of the policy's frames shown")
+        own, passed = app.cameras.frames, app.cameras.shown
+        time.sleep(2.0)
+        assert app.runtime.status().state == "running"
+        assert app.cameras.frames - own <= 1  # 4 Hz of its own would be 8 more
+        assert app.cameras.shown > passed
+        top = shown[-1]
+        assert top.shape == (256, 256, 3) and top.std() > 0  # a rendered scene, not a blank
+
+        app.runtime.stop()
+        wait_until(lambda: app.cameras.frames > own + 2, 30, "the feed rendering again after Stop")
+    finally:
+        app.stop()
