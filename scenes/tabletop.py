@@ -31,6 +31,9 @@ CUBE_RGBA: Final = {
     "green": (0.15, 0.70, 0.20, 1.0),
     "blue": (0.12, 0.30, 0.90, 1.0),
 }
+#: Shadow map edge [px]. 1024 looks the same as 2048 in 256 px camera images and renders the two
+#: cameras in 116 ms instead of 146 (software EGL, this CPU); 512 shows shadow acne.
+SHADOW_MAP_PX: Final = 1024
 CUBE_HALF: Final = 0.0125  # [m] half edge: 2.5 cm cubes
 CUBE_MASS: Final = 0.02  # [kg]
 BIN_POS: Final = (0.20, -0.17)  # [m] centre of the bin floor (x, y)
@@ -175,7 +178,7 @@ def scene_xml(opt: SceneOptions = SceneOptions()) -> str:
   <option timestep="{TIMESTEP:.8f}" cone="elliptic" impratio="10" integrator="implicitfast"/>
   <visual>
     <global offwidth="{size}" offheight="{size}"/>
-    <quality shadowsize="2048"/>
+    <quality shadowsize="{SHADOW_MAP_PX}"/>
     <headlight ambient="0.35 0.35 0.35" diffuse="0.3 0.3 0.3"/>
   </visual>
   {deps}
