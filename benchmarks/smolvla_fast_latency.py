@@ -18,7 +18,10 @@ and spread (min..max) [s] over the rounds and the ratio of medians to stock fp32
   unnormalised actions against stock fp32 for the same `noise` tensor, and the max abs diff
   [SO-100 units].
 
-Usage: `python benchmarks/smolvla_fast_latency.py [--rounds 5] [--variants fast ...]`.
+- `--busy N`: N other processes spin on the cores during the timed rounds (a browser, a
+  compile, another tenant): how each variant copes when it cannot have every core.
+
+Usage: `python benchmarks/smolvla_fast_latency.py [--rounds 5] [--variants fast ...] [--busy 1]`.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ import os
 import platform
 import resource
 import statistics
+import subprocess
 import sys
 import threading
 import time
@@ -167,7 +171,25 @@ def build_variants(
     return variants
 
 
-def run(rounds: int, names: list[str], autocast: bool = True) -> dict[str, Any]:
+class Busy:
+    """`n` child processes that spin on the CPU while the block runs."""
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.procs: list[subprocess.Popen] = []
+
+    def __enter__(self) -> Busy:
+        spin = [sys.executable, "-c", "while True: pass"]
+        self.procs = [subprocess.Popen(spin) for _ in range(self.n)]
+        return self
+
+    def __exit__(self, *_: Any) -> None:
+        for p in self.procs:
+            p.kill()
+            p.wait()
+
+
+def run(rounds: int, names: list[str], autocast: bool = True, busy: int = 0) -> dict[str, Any]:
     t_build = time.perf_counter()
     config = make_smolvla_config(build_smolvlm_dir("full"), "full")
     policy, pre, post = make_random_policy(config, seed=0)
@@ -208,24 +230,24 @@ def run(rounds: int, names: list[str], autocast: bool = True) -> dict[str, Any]:
     order = list(variants)
     load_log: list[float] = []
     load_at_start = os.getloadavg()
-    for r in range(rounds):
-        rot = order[r % len(order) :] + order[: r % len(order)]
-        for name in rot:
-            call = variants[name][0]
-            with PeakRss() as mem:
-                t0, c0 = time.perf_counter(), time.process_time()
-                call(batch, noise)
-                dt = time.perf_counter() - t0
-                cpu[name].append(time.process_time() - c0)
-            times[name].append(dt)
-            s = splits[name].take()
-            s["other"] = dt - sum(s.values())
-            split_log[name].append(s)
-            peak[name] = max(peak[name], mem.peak - mem.start)
-        line = "  ".join(f"{k}={times[k][-1]:.2f}" for k in order)
-        load_log.append(os.getloadavg()[0])
-        print(f"round {r + 1}/{rounds}: {line}  load {load_log[-1]:.1f}", flush=True)
-
+    with Busy(busy):
+        for r in range(rounds):
+            rot = order[r % len(order) :] + order[: r % len(order)]
+            for name in rot:
+                call = variants[name][0]
+                with PeakRss() as mem:
+                    t0, c0 = time.perf_counter(), time.process_time()
+                    call(batch, noise)
+                    dt = time.perf_counter() - t0
+                    cpu[name].append(time.process_time() - c0)
+                times[name].append(dt)
+                s = splits[name].take()
+                s["other"] = dt - sum(s.values())
+                split_log[name].append(s)
+                peak[name] = max(peak[name], mem.peak - mem.start)
+            line = "  ".join(f"{k}={times[k][-1]:.2f}" for k in order)
+            load_log.append(os.getloadavg()[0])
+            print(f"round {r + 1}/{rounds}: {line}  load {load_log[-1]:.1f}", flush=True)
     base = statistics.median(times["stock-fp32"])
     results = {}
     for name in order:
@@ -250,6 +272,7 @@ def run(rounds: int, names: list[str], autocast: bool = True) -> dict[str, Any]:
             "params_mb": param_mb(pol) if name != "stock-autocast" else param_mb(policy),
             "peak_rss_delta_mb": peak[name] / 2**20,
             "warm_up_s": warm_s.get(name, 0.0),
+            "threads_at_end": ", ".join(c.summary() for c in getattr(pol, "thread_choosers", [])),
             "preset": sf.get_preset(name).summary if name in sf.PRESETS else name,
             **agree[name],
         }
@@ -259,6 +282,7 @@ def run(rounds: int, names: list[str], autocast: bool = True) -> dict[str, Any]:
         "rounds": rounds,
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cpus, "
         f"torch threads {torch.get_num_threads()}",
+        "busy_processes": busy,
         "load_avg_at_start": load_at_start,
         "load_avg_per_round": load_log,
         "load_avg_at_end": os.getloadavg(),
@@ -291,12 +315,16 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--variants", nargs="*", default=list(FAST_VARIANTS))
     ap.add_argument("--no-autocast", action="store_true", help="skip the stock-autocast row")
+    ap.add_argument("--busy", type=int, default=0, help="spinning processes during the rounds")
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args()
-    report = run(args.rounds, list(args.variants), autocast=not args.no_autocast)
+    report = run(args.rounds, list(args.variants), not args.no_autocast, args.busy)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=2))
     print(table(report))
+    for name, r in report["results"].items():
+        if r["threads_at_end"]:
+            print(f"{name}: {r['threads_at_end']}")
     print(f"wrote {args.out}")
 
 
