@@ -7,10 +7,10 @@ preempted thread, and the same phase runs 2-4x slower on two threads than on one
 (benchmarks/README.md, "SmolVLA, fast path"). Which count wins depends on the moment, so the
 default fast preset measures instead of guessing:
 
-- `ThreadChooser` keeps, per phase, a running estimate [s] of one call on 1 thread and on all
-  of them; each call runs on the faster, and now and then one call re-tries the other (every
+- `ThreadChooser` keeps, per phase, the recent call times [s] on 1 thread and on all of them;
+  each call runs on the faster, and now and then a probe re-tries the other (every
   `probe_every` calls, doubling while the probe keeps losing, up to `probe_max`), so a change of
-  load is noticed within a few chunks and a losing probe costs one call.
+  load is noticed within a few chunks and a losing probe costs a call or three.
 - `use_adaptive_threads` gives the vision tower, the KV fill and the denoise step one chooser
   each; `use_small_op_threads` pins the KV fill and the denoise step to `n` threads.
 
@@ -20,18 +20,18 @@ default fast preset measures instead of guessing:
 from __future__ import annotations
 
 import functools
+import statistics
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from typing import Any, Final
+from typing import Any
 
 import torch
 from lerobot.policies.smolvla import SmolVLAPolicy
 
 from policy.smolvla_fast_checks import VISION, resolve
-
-EWMA: Final = 0.3  # weight of a new sample in the running estimate of the current choice
 
 _threads_lock = threading.Lock()
 _threads_users = 0
@@ -64,53 +64,84 @@ def few_threads(n: int) -> Iterator[None]:
 class ThreadChooser:
     """Picks 1 or `many` intra-op threads for one phase from the measured call times [s].
 
+    The estimate of a count is the median of its last `keep` calls (one slow call, a moment of
+    stolen CPU, does not flip the choice; a lasting change does within two calls). A probe runs
+    `probe_calls` calls on the other count and replaces that count's samples with them; a probe
+    that loses clearly (by more than `tie`) doubles the interval to the next one.
+
     Not thread-safe: one inference at a time (the backend's lock) calls `pick` and `record`.
     """
 
-    def __init__(self, name: str, many: int, probe_every: int = 8, probe_max: int = 256) -> None:
-        if many < 1 or probe_every < 1 or probe_max < probe_every:
+    def __init__(
+        self,
+        name: str,
+        many: int,
+        probe_every: int = 8,
+        probe_max: int = 64,
+        probe_calls: int = 1,
+        keep: int = 3,
+        tie: float = 0.1,
+    ) -> None:
+        if many < 1 or probe_every < 1 or probe_max < probe_every or probe_calls < 1 or keep < 1:
             raise ValueError(f"bad ThreadChooser({name!r}, {many}, {probe_every}, {probe_max})")
         self.name = name
         self.candidates: tuple[int, ...] = (many, 1) if many > 1 else (1,)
-        self.estimate_s: dict[int, float | None] = dict.fromkeys(self.candidates)
+        self.samples: dict[int, deque[float]] = {n: deque(maxlen=keep) for n in self.candidates}
         self.calls = dict.fromkeys(self.candidates, 0)
-        self.probe_every, self.probe_max = probe_every, probe_max
+        self.probe_every, self.probe_max, self.probe_calls = probe_every, probe_max, probe_calls
+        self.tie = tie
         self._interval = probe_every
         self._since_probe = 0
+        self._probing: int | None = None
+        self._probe: list[float] = []
+
+    def estimate_s(self, n: int) -> float | None:
+        """The median of the last calls on `n` threads [s], None before the first."""
+        return statistics.median(self.samples[n]) if self.samples[n] else None
 
     @property
     def best(self) -> int:
         """The count with the lowest estimate (untried counts first)."""
         for n in self.candidates:
-            if self.estimate_s[n] is None:
+            if not self.samples[n]:
                 return n
-        return min(self.candidates, key=lambda n: self.estimate_s[n] or 0.0)
+        return min(self.candidates, key=lambda n: self.estimate_s(n) or 0.0)
 
     def pick(self) -> int:
-        """The thread count for the next call: the best, or the other one when a probe is due."""
+        """The thread count for the next call: the best, or the other one during a probe."""
+        if self._probing is not None:
+            return self._probing
         best = self.best
         if len(self.candidates) > 1 and self._since_probe >= self._interval:
-            return next(n for n in self.candidates if n != best)
+            self._probing, self._probe = next(n for n in self.candidates if n != best), []
+            return self._probing
         return best
 
     def record(self, n: int, seconds: float) -> None:
         """One call on `n` threads took `seconds`."""
-        best = self.best
         self.calls[n] += 1
-        old = self.estimate_s[n]
-        if n != best and old is not None:  # a probe: its time replaces the stale estimate
-            self._since_probe = 0
-            won = seconds < (self.estimate_s[best] or float("inf"))
-            self._interval = self.probe_every if won else min(2 * self._interval, self.probe_max)
-            self.estimate_s[n] = seconds
+        if n != self._probing:
+            self.samples[n].append(seconds)
+            self._since_probe += 1
             return
-        self.estimate_s[n] = seconds if old is None else old + EWMA * (seconds - old)
-        self._since_probe += 1
+        self._probe.append(seconds)
+        if len(self._probe) < self.probe_calls:
+            return
+        current = next(c for c in self.candidates if c != n)
+        now = self.estimate_s(current) or float("inf")
+        probe = statistics.median(self._probe)
+        self.samples[n].clear()
+        self.samples[n].extend(self._probe)
+        self._probing, self._since_probe = None, 0
+        if probe < now:
+            self._interval = self.probe_every  # switched: check the old choice again soon
+        elif probe > (1 + self.tie) * now:
+            self._interval = min(2 * self._interval, self.probe_max)
 
     def summary(self) -> str:
         """E.g. "denoise step 2 threads (2: 31 ms, 1: 44 ms)"."""
-        est = self.estimate_s
-        times = ", ".join(f"{n}: {est[n] * 1e3:.0f} ms" for n in self.candidates if est[n])
+        est = {n: self.estimate_s(n) for n in self.candidates}
+        times = ", ".join(f"{n}: {t * 1e3:.0f} ms" for n, t in est.items() if t is not None)
         return f"{self.name} {self.best} thread{'s' * (self.best > 1)} ({times or 'untried'})"
 
 
@@ -140,7 +171,11 @@ def use_adaptive_threads(policy: SmolVLAPolicy) -> list[ThreadChooser]:
     many = torch.get_num_threads()
     model, vwe = policy.model, policy.model.vlm_with_expert
     vision = resolve(policy, VISION)
-    choosers = [ThreadChooser(name, many) for name in ("vision", "KV fill", "denoise step")]
+    choosers = [
+        ThreadChooser("vision", many),
+        ThreadChooser("KV fill", many),
+        ThreadChooser("denoise step", many, probe_calls=3),  # 9 comparable steps per chunk
+    ]
     vision.forward = _timed(vision.forward, choosers[0])
     vwe.forward = _timed(vwe.forward, choosers[1])
     last_cache: list[Any] = [None]

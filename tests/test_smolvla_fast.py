@@ -337,6 +337,8 @@ def test_thread_chooser_tries_both_then_keeps_the_faster_and_reprobes() -> None:
     probes = [i for i, n in enumerate(picks) if n == 1][1:]
     assert len(probes) >= 2 and probes[1] - probes[0] > 4  # a losing probe backs off
     assert "denoise step 2 threads (2: 30 ms, 1: 45 ms)" == c.summary()
+    c.record(c.pick(), 0.300)  # one call with stolen CPU: not a reason to switch
+    assert c.best == 2
     times = {2: 0.300, 1: 0.060}  # another process takes a core: two threads get 5x slower
     for _ in range(3):
         n = c.pick()
@@ -347,6 +349,17 @@ def test_thread_chooser_tries_both_then_keeps_the_faster_and_reprobes() -> None:
         n = c.pick()
         c.record(n, times[n])
     assert c.best == 2
+
+
+def test_thread_chooser_probes_with_several_calls_and_takes_their_median() -> None:
+    c = ThreadChooser("denoise step", many=2, probe_every=3, probe_calls=3)
+    for n, t in ((2, 0.05), (1, 0.04), (1, 0.04)):  # try both, then stay on the faster
+        assert c.pick() == n
+        c.record(n, t)
+    for t in (0.03, 0.20, 0.03):  # the probe: three calls on two threads  # one of them slowed down by something else
+        assert c.pick() == 2
+        c.record(2, t)
+    assert c.best == 2 and c.estimate_s(2) == 0.03
 
 
 def test_thread_chooser_on_one_thread_has_no_choice() -> None:
