@@ -159,7 +159,7 @@ _FAST: Final = replace(
 #: Presets by name; `deviation` is the full-size figure from benchmarks/smolvla_fast_latency.py.
 PRESETS: Final[dict[str, FastPreset]] = {
     "stock": FastPreset("stock"),
-    "fast": replace(_FAST, deviation="0.25% rel. error (equivalent, <= 1%)"),
+    "fast": replace(_FAST, deviation="0.26% rel. error (equivalent, <= 1%)"),
     "fast-v1": replace(_V1, deviation="0.27% rel. error (equivalent, <= 1%)"),
     "fast-1thread": replace(
         _FAST,

@@ -3,8 +3,9 @@
 torch's intra-op pool (OpenMP) splits each op across its threads and waits at a barrier for the
 slowest one. On a quiet 2-core CPU two threads are fastest everywhere; when another process,
 the browser or the app's own threads (sim, rendering, UI) take a core, every barrier waits for a
-preempted thread, and the same phase runs 2-4x slower on two threads than on one
-(benchmarks/README.md, "SmolVLA, fast path"). Which count wins depends on the moment, so the
+preempted thread: with one other process spinning, a denoise step took 230 ms on two threads
+against 100 ms on one, and up to 5x more in earlier runs (benchmarks/README.md, "SmolVLA,
+fast path"). Which count wins depends on the moment, so the
 default fast preset measures instead of guessing:
 
 - `ThreadChooser` keeps, per phase, the recent call times [s] on 1 thread and on all of them;
