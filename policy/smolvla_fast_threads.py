@@ -5,8 +5,8 @@ slowest one. On a quiet 2-core CPU two threads are fastest everywhere; when anot
 the browser or the app's own threads (sim, rendering, UI) take a core, every barrier waits for a
 preempted thread: with one other process spinning, a denoise step took 230 ms on two threads
 against 100 ms on one, and up to 5x more in earlier runs (benchmarks/README.md, "SmolVLA,
-fast path"). Which count wins depends on the moment, so the
-default fast preset measures instead of guessing:
+fast path"). Which count wins depends on the moment, so the default fast preset measures
+instead of guessing:
 
 - `ThreadChooser` keeps, per phase, the recent call times [s] on 1 thread and on all of them;
   each call runs on the faster, and now and then a probe re-tries the other (every

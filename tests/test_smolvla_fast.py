@@ -356,7 +356,7 @@ def test_thread_chooser_probes_with_several_calls_and_takes_their_median() -> No
     for n, t in ((2, 0.05), (1, 0.04), (1, 0.04)):  # try both, then stay on the faster
         assert c.pick() == n
         c.record(n, t)
-    for t in (0.03, 0.20, 0.03):  # the probe: three calls on two threads  # one of them slowed down by something else
+    for t in (0.03, 0.20, 0.03):  # the probe: three calls on two threads, one of them slowed
         assert c.pick() == 2
         c.record(2, t)
     assert c.best == 2 and c.estimate_s(2) == 0.03
