@@ -5,10 +5,12 @@ sim's latest snapshot and hands the images to `on_frame`; if offscreen rendering
 the feed calls `on_error` once with the reason and stops.
 
 While a policy runs, its worker renders the same cameras for every request; `show(images)`
-passes those to `on_frame` too, and the feed renders nothing of its own for `hold_s` [s] after
-each. The browser then shows what the policy saw, and the cores go to inference: at 4 Hz the
-feed's own renders took about half a core (software EGL), which made each full-size SmolVLA
-chunk in the app 35% slower (benchmarks/README.md, "App queue").
+passes those to `on_frame` too, and the feed renders nothing of its own while `running()` says
+the policy still runs (up to `max_hold_s` [s] after the last shown frame), or for `hold_s` [s]
+after each when no `running` is given. The browser then shows what the policy saw, and the
+cores go to inference: at 4 Hz the feed's own renders took about half a core (software EGL),
+and a full-size SmolVLA chunk in the app took 1.5x as long with them (benchmarks/README.md,
+"The app's queue").
 """
 
 from __future__ import annotations
@@ -38,13 +40,16 @@ class CameraFeed:
         rate_hz: float = 4.0,
         size: int = 256,  # [px]
         hold_s: float = 3.0,
+        running: Callable[[], bool] | None = None,
+        max_hold_s: float = 30.0,
     ) -> None:
         self.model, self.sim = model, sim
         self.on_frame, self.on_error = on_frame, on_error
         self.cameras = cameras
         self.period = 1.0 / rate_hz  # [s]
         self.size = size
-        self.hold_s = hold_s
+        self.hold_s, self.max_hold_s = hold_s, max_hold_s
+        self.running = running
         self.frames = 0  # rendered by this feed
         self.shown = 0  # passed on from `show`
         self.enabled = True
@@ -63,15 +68,18 @@ class CameraFeed:
 
     def show(self, images: dict[str, np.ndarray]) -> None:
         """Show images rendered elsewhere (camera -> image), if they hold all this feed's
-        cameras; the feed's own renders pause for `hold_s`. Any thread."""
+        cameras; the feed's own renders pause (see the module docstring). Any thread."""
         if not self.enabled or not all(c in images for c in self.cameras):
             return
-        self._shown_at = time.monotonic()
         self.on_frame({c: images[c] for c in self.cameras})
+        self._shown_at = time.monotonic()
         self.shown += 1
 
     def _borrowing(self) -> bool:
-        return time.monotonic() - self._shown_at < self.hold_s
+        since = time.monotonic() - self._shown_at  # [s]
+        if since < self.hold_s:
+            return True
+        return self.running is not None and since < self.max_hold_s and self.running()
 
     def _run(self) -> None:
         try:

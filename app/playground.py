@@ -132,6 +132,7 @@ class Playground:
             on_frame=self._on_camera_frame,
             on_error=lambda msg: self._on_camera_error(msg),
             rate_hz=config.camera_hz,
+            running=lambda: self.runtime.status().state == "running",
         )
         self._status_loop = RefreshLoop("status-line", 2.0, self._update_status)
 

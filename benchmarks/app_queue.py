@@ -18,7 +18,8 @@ checkpoint, wait until the fast path serves (the warm-up [s]), reset the scene t
 - chunk latency [s]: observation taken on the sim thread -> chunk ready on the worker thread
   (`AsyncController.latencies_s`, measured by the `ThreadWorker`; the controller sees it at the
   next tick, up to 1/30 s later): median, p95, max; split into `render` (the worker's Prepare
-  hook: both cameras) and `inference` (`policy.infer`), timed by wrappers this script puts
+  hook: both cameras; the feed's `on_frame` here shows nothing, so no JPEG encoding) and
+  `inference` (`policy.infer`), timed by wrappers this script puts
   around the runtime's own worker hooks;
 - the steady-state limit: with one worker and g >= 0.5 the queue never runs dry only if a chunk
   takes <= min(floor(g H), H / 2) / 30 Hz (H = 50: 0.83 s), next to the idle share
@@ -189,6 +190,7 @@ def run_one(
     events: list[SimEvent],
     args: argparse.Namespace,
     feed: CameraFeed | None,
+    active: list[PolicyRuntime],
 ) -> dict[str, Any]:
     """Load `name`, run the instruction for `args.seconds`, free the policy; one run's numbers."""
     load_before, rss_before = os.getloadavg(), rss_mb()
@@ -205,6 +207,7 @@ def run_one(
     print(f"  {name}: loaded in {load_s:.1f} s, serving {speed}", flush=True)
     on_images = feed.show if feed is not None and args.ui_view == "shared" else None
     runtime = TimedRuntime(env.model, backend, AsyncConfig(threshold=args.g), on_images=on_images)
+    active[:] = [runtime]  # the feed's `running()`, as Playground wires it
     h = backend.chunk_size
 
     sim.set_driver(hold)
@@ -233,6 +236,7 @@ def run_one(
     threads = backend.fast.thread_summary()
     if threads:
         print(f"  {name}: {threads}", flush=True)
+    active.clear()
     runtime.close()
     del runtime, backend
     gc.collect()
@@ -366,10 +370,12 @@ def main() -> None:
     sim.set_driver(hold)
     feed_errors: list[str] = []
     feed = None
+    active: list[PolicyRuntime] = []
     if args.ui_camera_hz > 0:
         feed = CameraFeed(
             env.model, sim, on_frame=lambda images: None, on_error=feed_errors.append,
             rate_hz=args.ui_camera_hz,
+            running=lambda: bool(active) and active[0].status().state == "running",
         )  # fmt: skip
     sim.start()
     if feed is not None:
@@ -380,7 +386,7 @@ def main() -> None:
         for k in range(args.repeats):
             print(f"repeat {k + 1}/{args.repeats}", flush=True)
             for name in args.inference:
-                run = run_one(name, spec, env, sim, hold, events, args, feed)
+                run = run_one(name, spec, env, sim, hold, events, args, feed, active)
                 runs.append({"repeat": k, **run})
     finally:
         if feed is not None:

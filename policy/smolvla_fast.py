@@ -172,7 +172,7 @@ PRESETS: Final[dict[str, FastPreset]] = {
         _FAST,
         name="fast-2threads",
         adaptive_threads=False,
-        deviation="0.24% rel. error (equivalent, <= 1%)",
+        deviation="0.23% rel. error (equivalent, <= 1%)",
     ),
     "fast-5steps": replace(
         _FAST, name="fast-5steps", num_steps=5, deviation="3.6% rel. error (random weights)"

@@ -142,6 +142,8 @@ class FastSwitch:
                 batch = self._make_batch()
             handle.warm_up(batch)  # the first chunk on the fast copy (oneDNN set-up)
             self._check(handle, batch)
+            for chooser in getattr(handle.fast, "thread_choosers", ()):
+                chooser.reset()  # warm-up times include set-up and the stock check's contention
         except Exception as e:  # noqa: BLE001 - reported (warning, log, status); stock serves
             log.exception("smolvla fast path %s failed; stock serves", self.preset.name)
             self._fail(f"{type(e).__name__}: {e}")

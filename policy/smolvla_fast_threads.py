@@ -10,8 +10,10 @@ instead of guessing:
 
 - `ThreadChooser` keeps, per phase, the recent call times [s] on 1 thread and on all of them;
   each call runs on the faster, and now and then a probe re-tries the other (every
-  `probe_every` calls, doubling while the probe keeps losing, up to `probe_max`), so a change of
-  load is noticed within a few chunks and a losing probe costs a call or three.
+  `probe_every` calls, doubling while the probe keeps losing, up to `probe_max`: 16 chunks for
+  the once-per-chunk phases, 64 steps (about 7 chunks) for the denoise step), so a freed core
+  is found again within about 16 chunks, a taken one at once, and a losing probe costs a call or
+  three.
 - `use_adaptive_threads` gives the vision tower, the KV fill and the denoise step one chooser
   each; `use_small_op_threads` pins the KV fill and the denoise step to `n` threads.
 
@@ -62,6 +64,12 @@ def few_threads(n: int) -> Iterator[None]:
                 torch.set_num_threads(_threads_saved)
 
 
+def process_threads() -> int:
+    """The process's intra-op thread count, as it is outside any `few_threads` block."""
+    with _threads_lock:
+        return _threads_saved if _threads_users else torch.get_num_threads()
+
+
 class ThreadChooser:
     """Picks 1 or `many` intra-op threads for one phase from the measured call times [s].
 
@@ -95,6 +103,7 @@ class ThreadChooser:
         self._since_probe = 0
         self._probing: int | None = None
         self._probe: list[float] = []
+        self._summary = self._describe()
 
     def estimate_s(self, n: int) -> float | None:
         """The median of the last calls on `n` threads [s], None before the first."""
@@ -120,6 +129,19 @@ class ThreadChooser:
 
     def record(self, n: int, seconds: float) -> None:
         """One call on `n` threads took `seconds`."""
+        self._record(n, seconds)
+        self._summary = self._describe()
+
+    def reset(self) -> None:
+        """Forget every sample (e.g. those of a warm-up, which include one-off set-up)."""
+        for q in self.samples.values():
+            q.clear()
+        self.calls = dict.fromkeys(self.candidates, 0)
+        self._interval, self._since_probe = self.probe_every, 0
+        self._probing, self._probe = None, []
+        self._summary = self._describe()
+
+    def _record(self, n: int, seconds: float) -> None:
         self.calls[n] += 1
         if n != self._probing:
             self.samples[n].append(seconds)
@@ -140,7 +162,11 @@ class ThreadChooser:
             self._interval = min(2 * self._interval, self.probe_max)
 
     def summary(self) -> str:
-        """E.g. "denoise step 2 threads (2: 31 ms, 1: 44 ms)"."""
+        """E.g. "denoise step 2 threads (2: 31 ms, 1: 44 ms)", as of the last `record` (safe to
+        read from another thread while calls run)."""
+        return self._summary
+
+    def _describe(self) -> str:
         est = {n: self.estimate_s(n) for n in self.candidates}
         times = ", ".join(f"{n}: {t * 1e3:.0f} ms" for n, t in est.items() if t is not None)
         return f"{self.name} {self.best} thread{'s' * (self.best > 1)} ({times or 'untried'})"
@@ -169,12 +195,12 @@ def _timed(
 def use_adaptive_threads(policy: SmolVLAPolicy) -> list[ThreadChooser]:
     """A `ThreadChooser` each for the vision tower, the KV fill and the denoise step of
     `policy` (a fast copy whose denoise step is `ExpertStep`, so the phases never nest)."""
-    many = torch.get_num_threads()
+    many = process_threads()
     model, vwe = policy.model, policy.model.vlm_with_expert
     vision = resolve(policy, VISION)
     choosers = [
-        ThreadChooser("vision", many),
-        ThreadChooser("KV fill", many),
+        ThreadChooser("vision", many, probe_max=16),  # once per chunk: re-try within 16 chunks
+        ThreadChooser("KV fill", many, probe_max=16),
         ThreadChooser("denoise step", many, probe_calls=3),  # 9 comparable steps per chunk
     ]
     vision.forward = _timed(vision.forward, choosers[0])
@@ -208,4 +234,10 @@ def use_small_op_threads(policy: SmolVLAPolicy, n: int) -> None:
     model.denoise_step = wrap(model.denoise_step)
 
 
-__all__ = ["ThreadChooser", "few_threads", "use_adaptive_threads", "use_small_op_threads"]
+__all__ = [
+    "ThreadChooser",
+    "few_threads",
+    "process_threads",
+    "use_adaptive_threads",
+    "use_small_op_threads",
+]

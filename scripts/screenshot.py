@@ -1,9 +1,12 @@
 """Take the README screenshots from the real app in Debian Chromium: start the playground, run an
 instruction with some added latency so the queue and the planned path show, and save a PNG;
 with `--classroom`, roles on: one browser requests control and runs the instruction, and the
-screenshot is what a second (watching) browser sees.
+screenshot is what a second (watching) browser sees. `--policy tiny` (or a checkpoint) shows a
+SmolVLA once its fast path serves: the counters say which path and threads, the Cameras panel
+shows the frames the policy was given.
 
-Run: `.venv/bin/python scripts/screenshot.py [--out docs/screenshot.png] [--classroom]`.
+Run: `.venv/bin/python scripts/screenshot.py [--out docs/screenshot.png] [--classroom]
+[--policy tiny --latency 0]`.
 """
 
 from __future__ import annotations
@@ -53,13 +56,17 @@ def main() -> None:
     ap.add_argument("--latency", type=float, default=0.5, help="added latency [s] per chunk")
     ap.add_argument("--wait", type=float, default=2.0, help="seconds after Run")
     ap.add_argument("--classroom", action="store_true", help="a watching browser, roles on")
+    ap.add_argument("--policy", default="scripted", help="scripted, tiny or a checkpoint")
     args = ap.parse_args()
     if args.classroom:
         classroom(args)
         return
-    app = Playground(ServeConfig(port=0, seed=3))
+    app = Playground(ServeConfig(port=0, seed=3, policy=args.policy))
     app.start()
     try:
+        switch = getattr(app.runtime.policy, "fast", None)  # SmolVLA: wait for the fast path
+        if switch is not None and not switch.wait(timeout=600):
+            print(f"note: {app.runtime.policy.speed_status()}")
         app.runtime.set_latency(args.latency)
         with browser_page(f"http://127.0.0.1:{app.port}", 1400, 900) as page:
             time.sleep(3)

@@ -23,11 +23,11 @@ def test_the_camera_panel_shows_the_policys_own_frames_while_it_runs(tmp_path: P
         wait_until(lambda: app.cameras.frames > 0, 60, "the feed's own first frame (idle)")
         app.panel._submit(None)  # the Run button, as the local user
         wait_until(lambda: app.cameras.shown >= 3, 120, "three of the policy's frames shown")
-        own, passed = app.cameras.frames, app.cameras.shown
-        time.sleep(2.0)
+        own, passed, t0 = app.cameras.frames, app.cameras.shown, time.monotonic()
+        wait_until(lambda: app.cameras.shown >= passed + 6, 180, "six more of the policy's frames")
         assert app.runtime.status().state == "running"
-        assert app.cameras.frames - own <= 1  # 4 Hz of its own would be 8 more
-        assert app.cameras.shown > passed
+        own_rate = (app.cameras.frames - own) / (time.monotonic() - t0)  # [Hz]; 4 if not paused
+        assert app.cameras.frames - own <= 1, own_rate
         top = shown[-1]
         assert top.shape == (256, 256, 3) and top.std() > 0  # a rendered scene, not a blank
 
