@@ -104,8 +104,8 @@ class FastSwitch:
         if self.state == "warming":
             return f"stock (fast path warming up: {self.preset.name})"
         if self.state == "fast":
-            threads = self.thread_summary()
-            threads = f"; now {threads}" if threads else ""
+            threads = self.thread_summary(short=True)
+            threads = f"; threads now: {threads}" if threads else ""
             return f"fast ({self.preset.name}: {self.preset.summary}{threads})"
         reason = self.reason or "unknown"
         if len(reason) > _REASON_CHARS:
@@ -114,13 +114,14 @@ class FastSwitch:
             return f"stock ({reason})"
         return f"stock (fast path failed: {reason})"
 
-    def thread_summary(self) -> str:
+    def thread_summary(self, short: bool = False) -> str:
         """The adaptive thread choice per phase, e.g. "vision 2 threads (2: 410 ms, 1: 690
-        ms), ..."; "" when the preset pins its threads or the fast path does not serve."""
+        ms), ..." (`short`: "vision 2, KV fill 1, denoise step 2"); "" when the preset pins its
+        threads or the fast path does not serve."""
         handle = self.handle
         fast = None if handle is None else handle.fast
         choosers = getattr(fast, "thread_choosers", None) if self.state == "fast" else None
-        return ", ".join(c.summary() for c in choosers or ())
+        return ", ".join(c.short() if short else c.summary() for c in choosers or ())
 
     def reset(self) -> None:
         """Forget lerobot's per-episode queues of the fast copy too."""

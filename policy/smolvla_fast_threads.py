@@ -103,7 +103,7 @@ class ThreadChooser:
         self._since_probe = 0
         self._probing: int | None = None
         self._probe: list[float] = []
-        self._summary = self._describe()
+        self._summary, self._short = self._describe()
 
     def estimate_s(self, n: int) -> float | None:
         """The median of the last calls on `n` threads [s], None before the first."""
@@ -130,7 +130,7 @@ class ThreadChooser:
     def record(self, n: int, seconds: float) -> None:
         """One call on `n` threads took `seconds`."""
         self._record(n, seconds)
-        self._summary = self._describe()
+        self._summary, self._short = self._describe()
 
     def reset(self) -> None:
         """Forget every sample (e.g. those of a warm-up, which include one-off set-up)."""
@@ -139,7 +139,7 @@ class ThreadChooser:
         self.calls = dict.fromkeys(self.candidates, 0)
         self._interval, self._since_probe = self.probe_every, 0
         self._probing, self._probe = None, []
-        self._summary = self._describe()
+        self._summary, self._short = self._describe()
 
     def _record(self, n: int, seconds: float) -> None:
         self.calls[n] += 1
@@ -166,10 +166,16 @@ class ThreadChooser:
         read from another thread while calls run)."""
         return self._summary
 
-    def _describe(self) -> str:
+    def short(self) -> str:
+        """E.g. "denoise step 2", as of the last `record` (any thread)."""
+        return self._short
+
+    def _describe(self) -> tuple[str, str]:
         est = {n: self.estimate_s(n) for n in self.candidates}
         times = ", ".join(f"{n}: {t * 1e3:.0f} ms" for n, t in est.items() if t is not None)
-        return f"{self.name} {self.best} thread{'s' * (self.best > 1)} ({times or 'untried'})"
+        best = self.best
+        long = f"{self.name} {best} thread{'s' * (best > 1)} ({times or 'untried'})"
+        return long, f"{self.name} {best}"
 
 
 def _timed(
