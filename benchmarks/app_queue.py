@@ -7,8 +7,8 @@ between runs + `PolicyRuntime` (its `ThreadWorker`, which renders both cameras i
 (`--ui-camera-hz`, 4 Hz as `ServeConfig.camera_hz`; 0 = off), which shows the frames the
 policy's worker rendered, as the app does (`--ui-view separate`: renders its own as well, the
 app before it shared them). The checkpoint is a SmolVLA with
-random weights: `--size full` (SmolVLM2-500M shapes, built once and cached next to the tiny one
-as `smolvla-full-random-v{BUILD_VERSION}`) or `--size tiny` (quick development runs).
+random weights, built once and cached (`policy.smolvla_backend.random_checkpoint`): `--size
+full` (SmolVLM2-500M shapes) or `--size tiny` (quick development runs).
 
 For each `--inference` name (`stock`: lerobot's own path, or a preset of
 `policy.smolvla_fast.PRESETS`), repeated `--repeats` times in alternation (A B A B ...): load the
@@ -48,7 +48,6 @@ import logging
 import math
 import os
 import platform
-import shutil
 import sys
 import threading
 import time
@@ -69,13 +68,8 @@ from app.sim_thread import Call, Reset, SimEvent, SimThread  # noqa: E402
 from policy.client import AsyncConfig  # noqa: E402
 from policy.instructions import parse_instruction  # noqa: E402
 from policy.limits import predicted_idle_fraction  # noqa: E402
-from policy.smolvla_backend import SmolVLABackend, load_policy_spec, tiny_checkpoint  # noqa: E402
+from policy.smolvla_backend import SmolVLABackend, load_policy_spec, random_checkpoint  # noqa: E402
 from policy.smolvla_fast import PRESETS  # noqa: E402
-from policy.smolvla_offline import (  # noqa: E402
-    BUILD_VERSION,
-    DEFAULT_CACHE,
-    build_random_pretrained,
-)
 from policy.types import ActionChunk, Observation, Policy  # noqa: E402
 from policy.workers import ContinuingPolicy, Prepare, ThreadWorker  # noqa: E402
 from scenes.env import TabletopEnv  # noqa: E402
@@ -83,20 +77,6 @@ from scenes.tabletop import CONTROL_HZ  # noqa: E402
 
 OUT = Path(__file__).resolve().parent / "results" / "app_queue.json"
 Timings = list[dict[str, float]]  # one entry per worker request, in order; values [s]
-
-
-def full_checkpoint(cache_dir: Path = DEFAULT_CACHE) -> Path:
-    """A full-size random SmolVLA `pretrained_model` dir, built once (as `tiny_checkpoint`)."""
-    out = cache_dir / f"smolvla-full-random-v{BUILD_VERSION}"
-    if not (out / "model.safetensors").is_file():
-        print(f"building {out} (once) ...", flush=True)
-        tmp = cache_dir / f"{out.name}.tmp{os.getpid()}"
-        build_random_pretrained(tmp, "full", cache_dir=cache_dir)
-        if out.exists():  # another process finished first
-            shutil.rmtree(tmp)
-        else:
-            tmp.rename(out)
-    return out
 
 
 class TimedPrepare:
@@ -354,9 +334,8 @@ def main() -> None:
         ap.error(str(e))
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
 
-    spec = "tiny" if args.size == "tiny" else str(full_checkpoint())
-    if args.size == "tiny":
-        tiny_checkpoint()  # build before timing anything
+    checkpoint = random_checkpoint(args.size)  # built once, before timing anything
+    spec = "tiny" if args.size == "tiny" else str(checkpoint)
     env = TabletopEnv()
     env.reset(args.seed)
     events: list[SimEvent] = []

@@ -21,8 +21,13 @@ from pathlib import Path
 import numpy as np
 
 from policy.client import AsyncConfig, AsyncController
-from policy.limits import delay_ticks, predicted_actions_per_s, predicted_idle_fraction
-from policy.types import ActionChunk, Observation
+from policy.limits import (
+    LinePolicy,
+    delay_ticks,
+    predicted_actions_per_s,
+    predicted_idle_fraction,
+)
+from policy.types import Observation
 from policy.workers import InlineWorker
 
 FPS = 30
@@ -31,22 +36,6 @@ LATENCIES_S = (0.0, 0.3, 0.8, 1.2, 1.5)
 THRESHOLDS = (0.0, 0.5, 0.7, 0.9)
 STEP = np.array([0.1, -0.05, 0.05, 0.0, 0.02, 0.01])  # (6,) SO-100 units per action
 RESULTS = Path(__file__).resolve().parent / "results" / "async_limit.json"
-
-
-class LinePolicy:
-    """Action k of a chunk = state + (k + 1) * STEP: one fixed line, whatever the latency."""
-
-    name = "line"
-    chunk_size = H
-    cameras: tuple[str, ...] = ()
-    needs_cubes = False
-
-    def infer(self, obs: Observation) -> ActionChunk:
-        k = np.arange(1, H + 1)[:, None]  # (H, 1)
-        return ActionChunk(obs.timestep, obs.state + k * STEP, obs.task)
-
-    def reset(self) -> None:
-        pass
 
 
 @dataclass(frozen=True)
@@ -65,7 +54,7 @@ class Row:
 
 def measure(latency_s: float, g: float, seconds: float) -> Row:
     controller = AsyncController(
-        InlineWorker(LinePolicy(), latency_s, FPS), H, AsyncConfig(threshold=g)
+        InlineWorker(LinePolicy(STEP, H), latency_s, FPS), H, AsyncConfig(threshold=g)
     )
     controller.start("follow the line")
     state, executed, n_ticks = np.zeros(6), 0, round(seconds * FPS)

@@ -31,6 +31,10 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
+from policy.types import ActionChunk, Observation
+
 
 def delay_ticks(latency_s: float, fps: float) -> int:
     """Control ticks a result takes to arrive: ceil(L * fps), with float noise forgiven."""
@@ -88,3 +92,24 @@ def predicted_idle_ticks(
             q = q0
         first = False
     return idle
+
+
+class LinePolicy:
+    """A reference policy for the limit: action k of a chunk = state + (k + 1) * `step` (SO-100
+    units per action; scalar or (6,)), so the arm follows one fixed line whatever the latency
+    and only the schedule decides the idle ticks."""
+
+    name = "line"
+    cameras: tuple[str, ...] = ()
+    needs_cubes = False
+
+    def __init__(self, step: float | np.ndarray = 0.01, chunk_size: int = 50) -> None:
+        self.step = np.asarray(step, dtype=float)
+        self.chunk_size = chunk_size
+
+    def infer(self, obs: Observation) -> ActionChunk:
+        k = np.arange(1, self.chunk_size + 1)[:, None]  # (H, 1)
+        return ActionChunk(obs.timestep, obs.state + k * self.step, obs.task)
+
+    def reset(self) -> None:
+        pass

@@ -256,18 +256,25 @@ class SmolVLABackend:
             self.fast.reset()
 
 
-def tiny_checkpoint(cache_dir: str | Path | None = None) -> Path:
-    """A tiny random SmolVLA `pretrained_model` dir (neutral stats), built once offline."""
+def random_checkpoint(size: str, cache_dir: str | Path | None = None) -> Path:
+    """A random-weight SmolVLA `pretrained_model` dir (neutral stats) of `size` "tiny" or
+    "full" (SmolVLM2-500M shapes, about 1.7 GB), built once offline and cached."""
     base = Path(cache_dir or DEFAULT_CACHE)
-    out = base / f"smolvla-tiny-random-v{BUILD_VERSION}"
+    out = base / f"smolvla-{size}-random-v{BUILD_VERSION}"
     if not (out / "model.safetensors").is_file():
+        log.info("building %s (once)", out)
         tmp = base / f"{out.name}.tmp{os.getpid()}"
-        build_random_pretrained(tmp, "tiny", cache_dir=base)
+        build_random_pretrained(tmp, size, cache_dir=base)
         if out.exists():  # another process finished first
             shutil.rmtree(tmp)
         else:
             tmp.rename(out)
     return out
+
+
+def tiny_checkpoint(cache_dir: str | Path | None = None) -> Path:
+    """The tiny random SmolVLA `pretrained_model` dir, built once offline."""
+    return random_checkpoint("tiny", cache_dir)
 
 
 def load_policy_spec(
@@ -303,5 +310,6 @@ __all__ = [
     "SmolVLABackend",
     "ensure_vlm_dir",
     "load_policy_spec",
+    "random_checkpoint",
     "tiny_checkpoint",
 ]

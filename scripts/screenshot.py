@@ -15,6 +15,7 @@ import argparse
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
@@ -28,6 +29,16 @@ from tests.browser import (  # noqa: E402
 )
 
 
+def save(page: Any, args: argparse.Namespace) -> None:
+    """Wait `args.wait` [s] after Run, close the notifications, write the PNG to `args.out`."""
+    time.sleep(args.wait)
+    close_notifications(page)
+    time.sleep(0.5)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(args.out))
+    print(f"wrote {args.out}")
+
+
 def classroom(args: argparse.Namespace) -> None:
     app = Playground(ServeConfig(port=0, seed=3, teacher_passcode="4321"))
     app.start()
@@ -39,12 +50,7 @@ def classroom(args: argparse.Namespace) -> None:
             gui_input(driver, "Instruction").fill(args.instruction)
             driver.keyboard.press("Enter")
             wait_until(lambda: "driving now: browser" in watcher.inner_text("body"), 60, "it")
-            time.sleep(args.wait)
-            close_notifications(watcher)
-            time.sleep(0.5)
-            args.out.parent.mkdir(parents=True, exist_ok=True)
-            watcher.screenshot(path=str(args.out))
-            print(f"wrote {args.out}")
+            save(watcher, args)
     finally:
         app.stop()
 
@@ -73,12 +79,7 @@ def main() -> None:
             box = gui_input(page, "Instruction")
             box.fill(args.instruction)
             page.keyboard.press("Enter")
-            time.sleep(args.wait)
-            close_notifications(page)
-            time.sleep(0.5)
-            args.out.parent.mkdir(parents=True, exist_ok=True)
-            page.screenshot(path=str(args.out))
-            print(f"wrote {args.out}")
+            save(page, args)
     finally:
         app.stop()
 

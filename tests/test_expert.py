@@ -70,6 +70,13 @@ def _observe(env: TabletopEnv, instruction: str) -> Observation:
     return Observation(env.tick, snap.joints, instruction, cubes=snap.cubes)
 
 
+def _start(env: TabletopEnv, task: str, instruction: str, *args: str) -> Observation:
+    """Seed 0 of `task` (e.g. "pick_place", "red") set up; its first observation."""
+    env.reset(0)
+    make_task(task, *args).initialize_episode(env, np.random.default_rng(0))
+    return _observe(env, instruction)
+
+
 def run_episode(
     env: TabletopEnv, expert: ScriptedExpert, task: Task, seed: int, mid_task=None
 ) -> bool:
@@ -167,9 +174,7 @@ def test_expert_succeeds_under_async_inference(
 def test_a_queue_the_plan_agrees_with_is_continued_unchanged(
     env: TabletopEnv, expert: ScriptedExpert
 ) -> None:
-    env.reset(0)
-    make_task("sort").initialize_episode(env, np.random.default_rng(0))
-    obs = _observe(env, "sort the cubes by colour")
+    obs = _start(env, "sort", "sort the cubes by colour")
     plan = expert.infer(obs).actions  # (50, 6)
     chunk = expert.infer_after(obs, plan[:24])
     assert chunk.start_timestep == obs.timestep and chunk.actions.shape == (50, 6)
@@ -181,9 +186,7 @@ def test_a_queue_ahead_of_the_plan_is_continued_from_where_it_ends(
 ) -> None:
     """The queue was planned from an older state and runs 5 ticks ahead of the new plan: the
     chunk keeps it and goes on from the plan's point where the queue ends, not 5 ticks back."""
-    env.reset(0)
-    make_task("sort").initialize_episode(env, np.random.default_rng(0))
-    obs = _observe(env, "sort the cubes by colour")
+    obs = _start(env, "sort", "sort the cubes by colour")
     plan = expert.infer(obs).actions  # (50, 6)
     chunk = expert.infer_after(obs, plan[5:25])  # (20, 6) queued
     np.testing.assert_allclose(chunk.actions[:20], plan[5:25])
@@ -193,9 +196,7 @@ def test_a_queue_ahead_of_the_plan_is_continued_from_where_it_ends(
 def test_a_queue_the_world_contradicts_is_replaced(
     env: TabletopEnv, expert: ScriptedExpert
 ) -> None:
-    env.reset(0)
-    make_task("pick_place", "red").initialize_episode(env, np.random.default_rng(0))
-    obs = _observe(env, "put the red cube in the bin")
+    obs = _start(env, "pick_place", "put the red cube in the bin", "red")
     elsewhere = np.tile(obs.state + np.array([30.0, -20.0, 15.0, 0.0, 40.0, 0.0]), (20, 1))
     np.testing.assert_allclose(
         expert.infer_after(obs, elsewhere).actions, expert.infer(obs).actions
@@ -224,9 +225,7 @@ def test_the_app_latency_wrapper_passes_the_queue_on(
     from policy.latency import LatencyPolicy
     from policy.workers import ContinuingPolicy
 
-    env.reset(0)
-    make_task("sort").initialize_episode(env, np.random.default_rng(0))
-    obs = _observe(env, "sort the cubes by colour")
+    obs = _start(env, "sort", "sort the cubes by colour")
     plan = expert.infer(obs).actions
     slow = LatencyPolicy(expert, 0.01)
     assert isinstance(slow, ContinuingPolicy)

@@ -6,32 +6,19 @@ import numpy as np
 import pytest
 
 from policy.client import AsyncConfig, AsyncController
-from policy.limits import delay_ticks, predicted_idle_fraction, predicted_idle_ticks
-from policy.types import ActionChunk, Observation
+from policy.limits import LinePolicy, delay_ticks, predicted_idle_fraction, predicted_idle_ticks
+from policy.types import Observation
 from policy.workers import InlineWorker
 
 FPS = 30
 H = 50
 
 
-class LinePolicy:
-    """Action k = state + (k + 1) * 0.01: the schedule alone decides the idle ticks."""
-
-    name = "line"
-    chunk_size = H
-    cameras: tuple[str, ...] = ()
-    needs_cubes = False
-
-    def infer(self, obs: Observation) -> ActionChunk:
-        return ActionChunk(obs.timestep, obs.state + 0.01 * np.arange(1, H + 1)[:, None], obs.task)
-
-    def reset(self) -> None:
-        pass
-
-
 def idle_ticks_of_a_run(d: int, g: float, n_actions: int) -> int:
     """Idle ticks the controller counts until its `n_actions`-th action executes."""
-    c = AsyncController(InlineWorker(LinePolicy(), d / FPS, FPS), H, AsyncConfig(threshold=g))
+    c = AsyncController(
+        InlineWorker(LinePolicy(0.01, H), d / FPS, FPS), H, AsyncConfig(threshold=g)
+    )
     c.start("follow the line")
     state, executed, tick = np.zeros(6), 0, 0
     while executed < n_actions:
