@@ -6,8 +6,8 @@ the feed calls `on_error` once with the reason and stops.
 
 While a policy runs, its worker renders the same cameras for every request; `show(images)`
 passes those to `on_frame` too, and the feed renders nothing of its own while `running()` says
-the policy still runs (up to `max_hold_s` [s] after the last shown frame), or for `hold_s` [s]
-after each when no `running` is given. The browser then shows what the policy saw, and the
+the policy still runs (up to `max_hold_s` [s] after the last shown frame, in case frames stop
+coming). The browser then shows what the policy saw, and the
 cores go to inference: at 4 Hz the feed's own renders took about half a core (software EGL),
 and a full-size SmolVLA chunk in the app took 1.5x as long with them (benchmarks/README.md,
 "The app's queue").
@@ -39,7 +39,6 @@ class CameraFeed:
         cameras: tuple[str, ...] = ("top", "wrist"),
         rate_hz: float = 4.0,
         size: int = 256,  # [px]
-        hold_s: float = 3.0,
         running: Callable[[], bool] | None = None,
         max_hold_s: float = 30.0,
     ) -> None:
@@ -48,7 +47,7 @@ class CameraFeed:
         self.cameras = cameras
         self.period = 1.0 / rate_hz  # [s]
         self.size = size
-        self.hold_s, self.max_hold_s = hold_s, max_hold_s
+        self.max_hold_s = max_hold_s
         self.running = running
         self.frames = 0  # rendered by this feed
         self.shown = 0  # passed on from `show`
@@ -77,8 +76,6 @@ class CameraFeed:
 
     def _borrowing(self) -> bool:
         since = time.monotonic() - self._shown_at  # [s]
-        if since < self.hold_s:
-            return True
         return self.running is not None and since < self.max_hold_s and self.running()
 
     def _run(self) -> None:
