@@ -11,6 +11,10 @@ coming). The browser then shows what the policy saw, and the
 cores go to inference: at 4 Hz the feed's own renders took about half a core (software EGL),
 and a full-size SmolVLA chunk in the app took 1.5x as long with them (benchmarks/README.md,
 "The app's queue").
+
+With nobody looking (`watched()` false: no browser connected) the feed renders nothing either:
+an idle server with no tab open used to spend about half a core on frames no one received.
+A tab that connects gets a fresh frame within one period.
 """
 
 from __future__ import annotations
@@ -41,6 +45,7 @@ class CameraFeed:
         size: int = 256,  # [px]
         running: Callable[[], bool] | None = None,
         max_hold_s: float = 30.0,
+        watched: Callable[[], bool] | None = None,
     ) -> None:
         self.model, self.sim = model, sim
         self.on_frame, self.on_error = on_frame, on_error
@@ -49,6 +54,7 @@ class CameraFeed:
         self.size = size
         self.max_hold_s = max_hold_s
         self.running = running
+        self.watched = watched  # None: always render
         self.frames = 0  # rendered by this feed
         self.shown = 0  # passed on from `show`
         self.enabled = True
@@ -78,6 +84,11 @@ class CameraFeed:
         since = time.monotonic() - self._shown_at  # [s]
         return self.running is not None and since < self.max_hold_s and self.running()
 
+    def _wanted(self) -> bool:
+        """True when the feed should render a frame of its own now."""
+        watched = self.watched is None or self.watched()
+        return self.enabled and watched and not self._borrowing()
+
     def _run(self) -> None:
         try:
             renderer = CameraRenderer(self.model, self.size, self.size)
@@ -90,7 +101,7 @@ class CameraFeed:
             while not self._stop.is_set():
                 t0 = time.perf_counter()
                 snap = self.sim.latest()
-                if self.enabled and snap.tick != last_tick and not self._borrowing():
+                if snap.tick != last_tick and self._wanted():
                     last_tick = snap.tick
                     images = renderer.render(snap.qpos, self.cameras)
                     try:

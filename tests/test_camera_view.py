@@ -1,5 +1,6 @@
-"""The Cameras panel while a camera policy runs: it shows the frames the policy was given, and
-the feed stops rendering the same scene a second time (the cores go to inference)."""
+"""The Cameras panel: while a camera policy runs it shows the frames the policy was given, and
+the feed stops rendering the same scene a second time (the cores go to inference); with no
+browser connected the feed renders nothing."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from app.headless_client import HeadlessClients
 from app.playground import Playground, ServeConfig
 from tests.browser import wait_until
 
@@ -18,7 +20,9 @@ def test_the_camera_panel_shows_the_policys_own_frames_while_it_runs(tmp_path: P
     show = app.cameras.on_frame
     app.cameras.on_frame = lambda images: (shown.append(images["top"]), show(images))
     app.start()
+    clients = HeadlessClients(app.port, n=1)  # someone watching: the feed renders when idle
     try:
+        assert clients.wait_first_frames(), clients.stats[0].errors
         assert app.runtime.policy.fast.wait(timeout=300), app.runtime.policy.speed_status()
         wait_until(lambda: app.cameras.frames > 0, 60, "the feed's own first frame (idle)")
         app.panel._submit(None)  # the Run button, as the local user
@@ -33,5 +37,28 @@ def test_the_camera_panel_shows_the_policys_own_frames_while_it_runs(tmp_path: P
 
         app.runtime.stop()
         wait_until(lambda: app.cameras.frames > own + 2, 30, "the feed rendering again after Stop")
+    finally:
+        clients.close()
+        app.stop()
+
+
+def test_the_feed_renders_only_while_a_browser_is_connected(tmp_path: Path) -> None:
+    app = Playground(ServeConfig(port=0, data_dir=tmp_path / "data"))
+    app.start()
+    try:
+        wait_until(lambda: app.sim.stats().ticks > 60, 30, "two seconds of sim ticks")
+        time.sleep(1.0)  # four feed periods with nobody connected
+        assert app.cameras.frames == 0
+        clients = HeadlessClients(app.port, n=1)
+        try:
+            assert clients.wait_first_frames(), clients.stats[0].errors
+            wait_until(lambda: app.cameras.frames >= 2, 30, "frames once a browser is connected")
+        finally:
+            clients.close()
+        wait_until(lambda: not app.server.get_clients(), 10, "the browser gone")
+        time.sleep(0.5)  # a frame started before the disconnect may still finish
+        gone = app.cameras.frames
+        time.sleep(1.0)
+        assert app.cameras.frames == gone
     finally:
         app.stop()
