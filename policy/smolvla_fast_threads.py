@@ -9,11 +9,14 @@ fast path"). Which count wins depends on the moment, so the default fast preset 
 instead of guessing:
 
 - `ThreadChooser` keeps, per phase, the recent call times [s] on 1 thread and on all of them;
-  each call runs on the faster, and now and then a probe re-tries the other (every
-  `probe_every` calls, doubling while the probe keeps losing, up to `probe_max`: 16 chunks for
-  the once-per-chunk phases, 64 steps (about 7 chunks) for the denoise step), so a freed core
-  is found again within about 16 chunks, a taken one at once, and a losing probe costs a call or
-  three.
+  each call runs on the faster, and now and then a probe re-tries the other. A taken core shows
+  in the all-threads times themselves (they rise above the 1-thread estimate and the choice
+  flips at once), so on all threads the chooser probes 1 thread only every `probe_max` calls,
+  a safety net. A freed core does not show in 1-thread times, so on 1 thread it probes every
+  `probe_every` calls, doubling while the probe keeps losing, up to `probe_max` (32 chunks for
+  the once-per-chunk phases, 64 steps, about 7 chunks, for the denoise step). A probe of the
+  vision tower on 1 thread costs about 0.4 s on a quiet host; probing every 8-16 chunks there
+  made the app's queue run dry now and then (benchmarks/README.md, "The app's queue").
 - `use_adaptive_threads` gives the vision tower, the KV fill and the denoise step one chooser
   each; `use_small_op_threads` pins the KV fill and the denoise step to `n` threads.
 
@@ -75,8 +78,10 @@ class ThreadChooser:
 
     The estimate of a count is the median of its last `keep` calls (one slow call, a moment of
     stolen CPU, does not flip the choice; a lasting change does within two calls). A probe runs
-    `probe_calls` calls on the other count and replaces that count's samples with them; a probe
-    that loses clearly (by more than `tie`) doubles the interval to the next one.
+    `probe_calls` calls on the other count and replaces that count's samples with them. While
+    `many` threads are best, probes come every `probe_max` calls; while 1 is, every `probe_every`
+    calls at first, the interval doubling (up to `probe_max`) after each probe that loses
+    clearly (by more than `tie`).
 
     Not thread-safe: one inference at a time (the backend's lock) calls `pick` and `record`.
     """
@@ -122,7 +127,8 @@ class ThreadChooser:
         if self._probing is not None:
             return self._probing
         best = self.best
-        if len(self.candidates) > 1 and self._since_probe >= self._interval:
+        interval = self.probe_max if best > 1 else self._interval
+        if len(self.candidates) > 1 and self._since_probe >= interval:
             self._probing, self._probe = next(n for n in self.candidates if n != best), []
             return self._probing
         return best
@@ -158,7 +164,7 @@ class ThreadChooser:
         self._probing, self._since_probe = None, 0
         if probe < now:
             self._interval = self.probe_every  # switched: check the old choice again soon
-        elif probe > (1 + self.tie) * now:
+        elif n > 1 and probe > (1 + self.tie) * now:  # on 1 thread, all of them still lose
             self._interval = min(2 * self._interval, self.probe_max)
 
     def summary(self) -> str:
@@ -205,8 +211,8 @@ def use_adaptive_threads(policy: SmolVLAPolicy) -> list[ThreadChooser]:
     model, vwe = policy.model, policy.model.vlm_with_expert
     vision = resolve(policy, VISION)
     choosers = [
-        ThreadChooser("vision", many, probe_max=16),  # once per chunk: re-try within 16 chunks
-        ThreadChooser("KV fill", many, probe_max=16),
+        ThreadChooser("vision", many, probe_max=32),  # once per chunk: re-try within 32 chunks
+        ThreadChooser("KV fill", many, probe_max=32),
         ThreadChooser("denoise step", many, probe_calls=3),  # 9 comparable steps per chunk
     ]
     vision.forward = _timed(vision.forward, choosers[0])

@@ -351,6 +351,42 @@ def test_thread_chooser_tries_both_then_keeps_the_faster_and_reprobes() -> None:
     assert c.best == 2
 
 
+def test_thread_chooser_on_a_quiet_cpu_probes_one_thread_only_every_probe_max_calls() -> None:
+    c = ThreadChooser("vision", many=2, probe_every=4, probe_max=32)
+    times = {2: 0.45, 1: 0.85}  # full-size vision tower on a quiet host [s]
+    picks = []
+    for _ in range(100):
+        n = c.pick()
+        picks.append(n)
+        c.record(n, times[n])
+    probes = [i for i, n in enumerate(picks) if n == 1]
+    assert probes[0] == 1  # both tried first
+    gaps = [b - a for a, b in zip(probes, probes[1:], strict=False)]
+    assert len(gaps) == 3 and min(gaps) > 30, gaps  # 4 calls of 100 on the slower count
+    times = {2: 0.45, 1: 0.30}  # 1 thread got faster (the all-threads time did not move)
+    for _ in range(33):
+        n = c.pick()
+        c.record(n, times[n])
+    assert c.best == 1  # the safety-net probe found it
+
+
+def test_thread_chooser_on_one_thread_keeps_probing_for_a_freed_core() -> None:
+    c = ThreadChooser("vision", many=2, probe_every=4, probe_max=16)
+    times = {2: 2.0, 1: 1.0}  # another process holds a core: 1 thread wins
+    picks = []
+    for _ in range(60):
+        n = c.pick()
+        picks.append(n)
+        c.record(n, times[n])
+    probes = [i for i, n in enumerate(picks) if n == 2][1:]
+    assert [b - a for a, b in zip(probes, probes[1:], strict=False)][:3] == [9, 17, 17]
+    times = {2: 0.45, 1: 1.0}  # the core is free again
+    for _ in range(17):
+        n = c.pick()
+        c.record(n, times[n])
+    assert c.best == 2
+
+
 def test_thread_chooser_probes_with_several_calls_and_takes_their_median() -> None:
     c = ThreadChooser("denoise step", many=2, probe_every=3, probe_calls=3)
     for n, t in ((2, 0.05), (1, 0.04), (1, 0.04)):  # try both, then stay on the faster
