@@ -56,6 +56,7 @@ from typing import Any
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks.host
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
@@ -65,6 +66,7 @@ from app.camera_feed import CameraFeed  # noqa: E402
 from app.drivers import JointTargetDriver  # noqa: E402
 from app.policy_runtime import PolicyRuntime  # noqa: E402
 from app.sim_thread import Call, Reset, SimEvent, SimThread  # noqa: E402
+from benchmarks.host import cpu_times, steal_share  # noqa: E402
 from policy.client import AsyncConfig  # noqa: E402
 from policy.instructions import parse_instruction  # noqa: E402
 from policy.limits import predicted_idle_fraction  # noqa: E402
@@ -173,7 +175,7 @@ def run_one(
     active: list[PolicyRuntime],
 ) -> dict[str, Any]:
     """Load `name`, run the instruction for `args.seconds`, free the policy; one run's numbers."""
-    load_before, rss_before = os.getloadavg(), rss_mb()
+    load_before, rss_before, cpu_before = os.getloadavg(), rss_mb(), cpu_times()
     fast = None if name == "stock" else name
     t0 = time.perf_counter()
     backend = load_backend(spec, env, fast)
@@ -263,6 +265,7 @@ def run_one(
         "sim_events": [f"{e.level}: {e.text}" for e in events[n_events:]],
         "load_avg_before": load_before,
         "load_avg_after": os.getloadavg(),
+        "cpu_steal_share": steal_share(cpu_before, cpu_times()),
         "rss_mb_before": rss_before,
         "rss_mb_after": rss_mb(),
     }
@@ -404,6 +407,8 @@ def main() -> None:
     print(
         f"tick rate [Hz]: {', '.join(f'{n} {s["tick_rate_hz"]:.2f}' for n, s in summary.items())}"
     )
+    stolen = ", ".join(f"{r['inference']} {r['cpu_steal_share']:.0%}" for r in runs)
+    print(f"CPU stolen by the hypervisor per run: {stolen}")
     meta = {
         "what": "app loop (SimThread + PolicyRuntime + CameraFeed) driven by a random-weight "
         "SmolVLA for a fixed wall time",

@@ -48,6 +48,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
+from benchmarks.host import cpu_times, steal_share  # noqa: E402
 from policy import smolvla_fast as sf  # noqa: E402
 from policy.features import CAMERAS, STATE, image_key  # noqa: E402
 from policy.smolvla_offline import (  # noqa: E402
@@ -229,10 +230,14 @@ def run(rounds: int, names: list[str], autocast: bool = True, busy: int = 0) -> 
     peak: dict[str, int] = dict.fromkeys(variants, 0)
     order = list(variants)
     load_log: list[float] = []
+    steal_log: list[float] = []
     load_at_start = os.getloadavg()
+    started = time.strftime("%Y-%m-%d %H:%M:%S %Z")
+    cpu_at_start = cpu_times()
     with Busy(busy):
         for r in range(rounds):
             rot = order[r % len(order) :] + order[: r % len(order)]
+            cpu_round = cpu_times()
             for name in rot:
                 call = variants[name][0]
                 with PeakRss() as mem:
@@ -247,7 +252,13 @@ def run(rounds: int, names: list[str], autocast: bool = True, busy: int = 0) -> 
                 peak[name] = max(peak[name], mem.peak - mem.start)
             line = "  ".join(f"{k}={times[k][-1]:.2f}" for k in order)
             load_log.append(os.getloadavg()[0])
-            print(f"round {r + 1}/{rounds}: {line}  load {load_log[-1]:.1f}", flush=True)
+            steal_log.append(steal_share(cpu_round, cpu_times()))
+            print(
+                f"round {r + 1}/{rounds}: {line}  load {load_log[-1]:.1f}  "
+                f"steal {steal_log[-1]:.0%}",
+                flush=True,
+            )
+    steal = steal_share(cpu_at_start, cpu_times())
     base = statistics.median(times["stock-fp32"])
     results = {}
     for name in order:
@@ -283,6 +294,9 @@ def run(rounds: int, names: list[str], autocast: bool = True, busy: int = 0) -> 
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cpus, "
         f"torch threads {torch.get_num_threads()}",
         "busy_processes": busy,
+        "started": started,
+        "cpu_steal_share": steal,
+        "cpu_steal_share_per_round": steal_log,
         "load_avg_at_start": load_at_start,
         "load_avg_per_round": load_log,
         "load_avg_at_end": os.getloadavg(),
@@ -322,6 +336,10 @@ def main() -> None:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=2))
     print(table(report))
+    print(
+        f"started {report['started']}; CPU stolen by the hypervisor during the rounds: "
+        f"{report['cpu_steal_share']:.0%}"
+    )
     for name, r in report["results"].items():
         if r["threads_at_end"]:
             print(f"{name}: {r['threads_at_end']}")

@@ -181,13 +181,13 @@ PRESETS: Final[dict[str, FastPreset]] = {
         _FAST,
         name="fast-3steps",
         num_steps=3,
-        deviation="about 4.5% rel. error (random weights; measured on fast-v1)",
+        deviation="4.4% rel. error (random weights)",
     ),
     "fast-384": replace(
         _FAST,
         name="fast-384",
         image_pad=384,
-        deviation="about 18% rel. error (random weights; measured on fast-v1)",
+        deviation="18% rel. error (random weights)",
     ),
     "fast-256": replace(
         _FAST, name="fast-256", image_pad=256, deviation="38% rel. error (random weights)"
