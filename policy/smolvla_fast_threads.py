@@ -14,9 +14,10 @@ instead of guessing:
   flips at once), so on all threads the chooser probes 1 thread only every `probe_max` calls,
   a safety net. A freed core does not show in 1-thread times, so on 1 thread it probes every
   `probe_every` calls, doubling while the probe keeps losing, up to `probe_max` (32 chunks for
-  the once-per-chunk phases, 64 steps, about 7 chunks, for the denoise step). A probe of the
-  vision tower on 1 thread costs about 0.4 s on a quiet host; probing every 8-16 chunks there
-  made the app's queue run dry now and then (benchmarks/README.md, "The app's queue").
+  the once-per-chunk phases, 64 steps, about 7 chunks, for the denoise step). Any switch starts
+  the schedule afresh. A probe of the vision tower on 1 thread costs 0.25-0.3 s on a quiet host,
+  and the chunks it slows are the ones that let the app's queue run dry there
+  (benchmarks/README.md, "The app's queue").
 - `use_adaptive_threads` gives the vision tower, the KV fill and the denoise step one chooser
   each; `use_small_op_threads` pins the KV fill and the denoise step to `n` threads.
 
@@ -81,7 +82,8 @@ class ThreadChooser:
     `probe_calls` calls on the other count and replaces that count's samples with them. While
     `many` threads are best, probes come every `probe_max` calls; while 1 is, every `probe_every`
     calls at first, the interval doubling (up to `probe_max`) after each probe that loses
-    clearly (by more than `tie`).
+    clearly (by more than `tie`). A switch, by a probe or by the current count's own times,
+    starts that schedule afresh.
 
     Not thread-safe: one inference at a time (the backend's lock) calls `pick` and `record`.
     """
@@ -150,8 +152,11 @@ class ThreadChooser:
     def _record(self, n: int, seconds: float) -> None:
         self.calls[n] += 1
         if n != self._probing:
+            tried, before = all(self.samples.values()), self.best
             self.samples[n].append(seconds)
             self._since_probe += 1
+            if tried and self.best != before:  # flipped on its own times: a new schedule
+                self._since_probe, self._interval = 0, self.probe_every
             return
         self._probe.append(seconds)
         if len(self._probe) < self.probe_calls:
@@ -162,8 +167,8 @@ class ThreadChooser:
         self.samples[n].clear()
         self.samples[n].extend(self._probe)
         self._probing, self._since_probe = None, 0
-        if probe < now:
-            self._interval = self.probe_every  # switched: check the old choice again soon
+        if probe < now:  # switched; on 1 thread now, all of them are re-tried soon
+            self._interval = self.probe_every
         elif n > 1 and probe > (1 + self.tie) * now:  # on 1 thread, all of them still lose
             self._interval = min(2 * self._interval, self.probe_max)
 

@@ -387,6 +387,23 @@ def test_thread_chooser_on_one_thread_keeps_probing_for_a_freed_core() -> None:
     assert c.best == 2
 
 
+def test_thread_chooser_after_flipping_to_one_thread_retries_all_after_probe_every() -> None:
+    c = ThreadChooser("denoise step", many=2, probe_every=4, probe_max=32)
+
+    def run(times: dict[int, float], calls: int) -> list[int]:
+        picks = []
+        for _ in range(calls):
+            n = c.pick()
+            picks.append(n)
+            c.record(n, times[n])
+        return picks
+
+    run({2: 0.030, 1: 0.045}, 50)  # quiet: two threads, a probe of one now and then
+    # a core is taken: the two-thread times pass the one-thread estimate and the choice flips
+    # after two calls; the first re-try of two threads comes 4 calls later, not at once
+    assert run({2: 0.300, 1: 0.060}, 8) == [2, 2, 1, 1, 1, 1, 2, 1]
+
+
 def test_thread_chooser_probes_with_several_calls_and_takes_their_median() -> None:
     c = ThreadChooser("denoise step", many=2, probe_every=3, probe_calls=3)
     for n, t in ((2, 0.05), (1, 0.04), (1, 0.04)):  # try both, then stay on the faster
