@@ -12,9 +12,10 @@ cores go to inference: at 4 Hz the feed's own renders took about half a core (so
 and a full-size SmolVLA chunk in the app took 1.5x as long with them (benchmarks/README.md,
 "The app's queue").
 
-With nobody looking (`watched()` false: no browser connected) the feed renders nothing either:
-an idle server with no tab open used to spend about half a core on frames no one received.
-A tab that connects gets a fresh frame within one period.
+With nobody looking (`watched()` false: no browser connected) the feed renders and shows
+nothing: an idle server with no tab open used to spend about half a core on frames no one
+received (benchmarks/README.md, "An idle server"). A tab that connects first sees the last
+frame shown, then a fresh one within one period.
 """
 
 from __future__ import annotations
@@ -74,7 +75,7 @@ class CameraFeed:
     def show(self, images: dict[str, np.ndarray]) -> None:
         """Show images rendered elsewhere (camera -> image), if they hold all this feed's
         cameras; the feed's own renders pause (see the module docstring). Any thread."""
-        if not self.enabled or not all(c in images for c in self.cameras):
+        if not self.enabled or not self._watched() or not all(c in images for c in self.cameras):
             return
         self.on_frame({c: images[c] for c in self.cameras})
         self._shown_at = time.monotonic()
@@ -84,9 +85,12 @@ class CameraFeed:
         since = time.monotonic() - self._shown_at  # [s]
         return self.running is not None and since < self.max_hold_s and self.running()
 
+    def _watched(self) -> bool:
+        return self.watched is None or self.watched()
+
     def _wanted(self) -> bool:
         """True when the feed should render a frame of its own now."""
-        watched = self.watched is None or self.watched()
+        watched = self._watched()
         return self.enabled and watched and not self._borrowing()
 
     def _run(self) -> None:

@@ -22,7 +22,7 @@ def test_the_camera_panel_shows_the_policys_own_frames_while_it_runs(tmp_path: P
     app.start()
     clients = HeadlessClients(app.port, n=1)  # someone watching: the feed renders when idle
     try:
-        assert clients.wait_first_frames(), clients.stats[0].errors
+        assert clients.wait_first_frames() and not clients.stats[0].errors, clients.stats[0].errors
         assert app.runtime.policy.fast.wait(timeout=300), app.runtime.policy.speed_status()
         wait_until(lambda: app.cameras.frames > 0, 60, "the feed's own first frame (idle)")
         app.panel._submit(None)  # the Run button, as the local user
@@ -44,21 +44,30 @@ def test_the_camera_panel_shows_the_policys_own_frames_while_it_runs(tmp_path: P
 
 def test_the_feed_renders_only_while_a_browser_is_connected(tmp_path: Path) -> None:
     app = Playground(ServeConfig(port=0, data_dir=tmp_path / "data"))
+    answers: list[bool] = []  # what the feed's loop was told, in order (one thread asks)
+    watched = app.cameras.watched
+    assert watched is not None
+    app.cameras.watched = lambda: (answers.append(w := watched()), w)[1]
+
+    def asked_unwatched(since: int, times: int) -> bool:
+        return answers[since:].count(False) >= times
+
     app.start()
     try:
-        wait_until(lambda: app.sim.stats().ticks > 60, 30, "two seconds of sim ticks")
-        time.sleep(1.0)  # four feed periods with nobody connected
-        assert app.cameras.frames == 0
+        wait_until(lambda: asked_unwatched(0, 4), 60, "the feed's loop asking 4 times")
+        assert app.cameras.frames == 0  # nobody connected: no frame rendered
         clients = HeadlessClients(app.port, n=1)
         try:
-            assert clients.wait_first_frames(), clients.stats[0].errors
-            wait_until(lambda: app.cameras.frames >= 2, 30, "frames once a browser is connected")
+            assert clients.wait_first_frames() and not clients.stats[0].errors, clients.stats
+            wait_until(lambda: app.cameras.frames >= 2, 60, "frames once a browser is connected")
         finally:
             clients.close()
         wait_until(lambda: not app.server.get_clients(), 10, "the browser gone")
-        time.sleep(0.5)  # a frame started before the disconnect may still finish
-        gone = app.cameras.frames
-        time.sleep(1.0)
+        # the loop asks, then renders: once it was told "unwatched", no render is in flight
+        n = len(answers)
+        wait_until(lambda: asked_unwatched(n, 1), 30, "the loop noticing the browser gone")
+        gone, n = app.cameras.frames, len(answers)
+        wait_until(lambda: asked_unwatched(n, 4), 30, "the loop asking 4 more times")
         assert app.cameras.frames == gone
     finally:
         app.stop()
