@@ -9,15 +9,18 @@ fast path"). Which count wins depends on the moment, so the default fast preset 
 instead of guessing:
 
 - `ThreadChooser` keeps, per phase, the recent call times [s] on 1 thread and on all of them;
-  each call runs on the faster, and now and then a probe re-tries the other. A taken core shows
-  in the all-threads times themselves (they rise above the 1-thread estimate and the choice
-  flips at once), so on all threads the chooser probes 1 thread only every `probe_max` calls,
-  a safety net. A freed core does not show in 1-thread times, so on 1 thread it probes every
-  `probe_every` calls, doubling while the probe keeps losing, up to `probe_max` (32 chunks for
-  the once-per-chunk phases, 64 steps, about 7 chunks, for the denoise step). Any switch starts
-  the schedule afresh. A probe of the vision tower on 1 thread costs 0.25-0.3 s on a quiet host,
-  and the chunks it slows are the ones that let the app's queue run dry there
-  (benchmarks/README.md, "The app's queue").
+  each call runs on the faster, and now and then a probe re-tries the other.
+- The denoise step explores on its own; its probes are cheap (3 of a chunk's 10 steps). A taken
+  core shows in the all-threads times themselves (they rise above the 1-thread estimate and the
+  choice flips at once), so on all threads it probes 1 thread only every `probe_max` (64)
+  steps, a safety net. A freed core does not show in 1-thread times, so on 1 thread it probes
+  every `probe_every` steps, doubling while the probe keeps losing. Any switch starts the
+  schedule afresh.
+- The vision tower and the KV fill run once per chunk, and a probe of the vision tower on 1
+  thread costs 0.25-0.3 s on a quiet host: those slow chunks were the only ones that let the
+  app's queue run dry there (benchmarks/README.md, "The app's queue"). So they *follow* the
+  denoise step: they probe the other count only when the denoise step clearly prefers it
+  (`leaning`), or every `probe_max` (128) chunks as a safety net.
 - `use_adaptive_threads` gives the vision tower, the KV fill and the denoise step one chooser
   each; `use_small_op_threads` pins the KV fill and the denoise step to `n` threads.
 
@@ -79,11 +82,16 @@ class ThreadChooser:
 
     The estimate of a count is the median of its last `keep` calls (one slow call, a moment of
     stolen CPU, does not flip the choice; a lasting change does within two calls). A probe runs
-    `probe_calls` calls on the other count and replaces that count's samples with them. While
-    `many` threads are best, probes come every `probe_max` calls; while 1 is, every `probe_every`
-    calls at first, the interval doubling (up to `probe_max`) after each probe that loses
-    clearly (by more than `tie`). A switch, by a probe or by the current count's own times,
-    starts that schedule afresh.
+    `probe_calls` calls on the other count and replaces that count's samples with them.
+
+    On its own it tries both counts first; then, while `many` threads are best, it probes every
+    `probe_max` calls, and while 1 is, every `probe_every` calls at first, the interval doubling
+    (up to `probe_max`) after each probe that loses clearly (by more than `tie`). A switch, by a
+    probe or by the current count's own times, starts that schedule afresh.
+
+    With `follow` (the chooser of a phase with cheaper probes, under the same load) it starts on
+    `many` and probes the other count only when `follow` leans to that count, at most every
+    `probe_every` calls (doubling while such probes lose), or every `probe_max` calls.
 
     Not thread-safe: one inference at a time (the backend's lock) calls `pick` and `record`.
     """
@@ -97,6 +105,7 @@ class ThreadChooser:
         probe_calls: int = 1,
         keep: int = 3,
         tie: float = 0.1,
+        follow: ThreadChooser | None = None,
     ) -> None:
         if many < 1 or probe_every < 1 or probe_max < probe_every or probe_calls < 1 or keep < 1:
             raise ValueError(f"bad ThreadChooser({name!r}, {many}, {probe_every}, {probe_max})")
@@ -106,6 +115,7 @@ class ThreadChooser:
         self.calls = dict.fromkeys(self.candidates, 0)
         self.probe_every, self.probe_max, self.probe_calls = probe_every, probe_max, probe_calls
         self.tie = tie
+        self.follow = follow
         self._interval = probe_every
         self._since_probe = 0
         self._probing: int | None = None
@@ -118,22 +128,44 @@ class ThreadChooser:
 
     @property
     def best(self) -> int:
-        """The count with the lowest estimate (untried counts first)."""
-        for n in self.candidates:
-            if not self.samples[n]:
-                return n
-        return min(self.candidates, key=lambda n: self.estimate_s(n) or 0.0)
+        """The count with the lowest estimate; untried counts first (a follower: `many` until
+        it has tried something)."""
+        tried = [n for n in self.candidates if self.samples[n]]
+        if not tried or (self.follow is None and len(tried) < len(self.candidates)):
+            return next(n for n in self.candidates if n not in tried)
+        return min(tried, key=lambda n: self.estimate_s(n) or 0.0)
+
+    def leaning(self) -> int | None:
+        """The count whose estimate beats the other's by more than `tie`; None while a count is
+        untried or the two are too close to call."""
+        est = [self.estimate_s(n) for n in self.candidates]
+        if len(est) < 2 or est[0] is None or est[1] is None:
+            return None
+        if est[0] * (1 + self.tie) < est[1]:
+            return self.candidates[0]
+        if est[1] * (1 + self.tie) < est[0]:
+            return self.candidates[1]
+        return None
 
     def pick(self) -> int:
         """The thread count for the next call: the best, or the other one during a probe."""
         if self._probing is not None:
             return self._probing
         best = self.best
-        interval = self.probe_max if best > 1 else self._interval
-        if len(self.candidates) > 1 and self._since_probe >= interval:
+        if len(self.candidates) > 1 and self._probe_due(best):
             self._probing, self._probe = next(n for n in self.candidates if n != best), []
             return self._probing
         return best
+
+    def _probe_due(self, best: int) -> bool:
+        if self.follow is None:
+            return self._since_probe >= (self.probe_max if best > 1 else self._interval)
+        if self._since_probe >= self.probe_max:
+            return True
+        other = next(n for n in self.candidates if n != best)
+        if self.follow.leaning() != other:
+            return False
+        return not self.samples[other] or self._since_probe >= self._interval
 
     def record(self, n: int, seconds: float) -> None:
         """One call on `n` threads took `seconds`."""
@@ -169,7 +201,7 @@ class ThreadChooser:
         self._probing, self._since_probe = None, 0
         if probe < now:  # switched; on 1 thread now, all of them are re-tried soon
             self._interval = self.probe_every
-        elif n > 1 and probe > (1 + self.tie) * now:  # on 1 thread, all of them still lose
+        elif (n > 1 or self.follow is not None) and probe > (1 + self.tie) * now:  # in vain
             self._interval = min(2 * self._interval, self.probe_max)
 
     def summary(self) -> str:
@@ -215,10 +247,11 @@ def use_adaptive_threads(policy: SmolVLAPolicy) -> list[ThreadChooser]:
     many = process_threads()
     model, vwe = policy.model, policy.model.vlm_with_expert
     vision = resolve(policy, VISION)
-    choosers = [
-        ThreadChooser("vision", many, probe_max=32),  # once per chunk: re-try within 32 chunks
-        ThreadChooser("KV fill", many, probe_max=32),
-        ThreadChooser("denoise step", many, probe_calls=3),  # 9 comparable steps per chunk
+    denoise = ThreadChooser("denoise step", many, probe_calls=3)  # 9 comparable steps a chunk
+    choosers = [  # the once-per-chunk phases probe when the denoise step's times say so
+        ThreadChooser("vision", many, probe_max=128, follow=denoise),
+        ThreadChooser("KV fill", many, probe_max=128, follow=denoise),
+        denoise,
     ]
     vision.forward = _timed(vision.forward, choosers[0])
     vwe.forward = _timed(vwe.forward, choosers[1])

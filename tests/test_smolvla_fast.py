@@ -404,6 +404,48 @@ def test_thread_chooser_after_flipping_to_one_thread_retries_all_after_probe_eve
     assert run({2: 0.300, 1: 0.060}, 8) == [2, 2, 1, 1, 1, 1, 2, 1]
 
 
+def _drive(c: ThreadChooser, times: dict[int, float], calls: int) -> list[int]:
+    picks = []
+    for _ in range(calls):
+        n = c.pick()
+        picks.append(n)
+        c.record(n, times[n])
+    return picks
+
+
+def test_a_follower_probes_only_when_its_leader_leans_the_other_way() -> None:
+    leader = ThreadChooser("denoise step", many=2, probe_every=4, probe_max=16)
+    vision = ThreadChooser("vision", many=2, probe_every=4, probe_max=128, follow=leader)
+    _drive(leader, {2: 0.030, 1: 0.045}, 10)  # quiet: the denoise step leans to 2 threads
+    assert leader.leaning() == 2
+    assert _drive(vision, {2: 0.30, 1: 0.56}, 100) == [2] * 100  # no probe of 1 at all
+    _drive(leader, {2: 0.300, 1: 0.060}, 3)  # a core is taken: the denoise step flips
+    assert leader.leaning() == 1
+    # 1 thread is tried at once; it loses to the stale 2-thread estimate (0.30 s) until two
+    # slow 2-thread calls have replaced it, then the vision tower stays on 1 thread
+    assert _drive(vision, {2: 0.60, 1: 0.50}, 6) == [1, 2, 2, 1, 1, 1]
+    _drive(leader, {2: 0.030, 1: 0.045}, 40)  # the core is free again; its probe finds out
+    assert leader.leaning() == 2
+    picks = _drive(vision, {2: 0.30, 1: 0.56}, 10)
+    assert 2 in picks[:4] and set(picks[picks.index(2) :]) == {2}  # within probe_every calls
+
+
+def test_a_follower_that_disagrees_with_its_leader_backs_off_and_has_a_safety_net() -> None:
+    leader = ThreadChooser("denoise step", many=2, probe_every=4, probe_max=16)
+    small = ThreadChooser("vision", many=2, probe_every=4, probe_max=64, follow=leader)
+    _drive(leader, {2: 0.030, 1: 0.045}, 10)  # the leader leans to 2 threads
+    times = {2: 0.235, 1: 0.132}  # 256 px images: the vision tower is faster on 1 thread
+    _drive(small, times, 3)
+    small.samples[1].extend([0.132] * 3)  # it once found 1 thread faster (a safety-net probe)
+    picks = _drive(small, times, 60)
+    probes = [i for i, n in enumerate(picks) if n == 2]
+    gaps = [b - a for a, b in zip(probes, probes[1:], strict=False)]
+    assert small.best == 1 and gaps == [9, 17], gaps  # losing probes back off: 4, 8, 16 calls
+    lone = ThreadChooser("vision", many=2, probe_max=64, follow=ThreadChooser("x", many=2))
+    picks = _drive(lone, {2: 0.30, 1: 0.20}, 70)  # the leader has no opinion yet
+    assert picks.index(1) == 64  # the safety net tries 1 thread anyway
+
+
 def test_thread_chooser_probes_with_several_calls_and_takes_their_median() -> None:
     c = ThreadChooser("denoise step", many=2, probe_every=3, probe_calls=3)
     for n, t in ((2, 0.05), (1, 0.04), (1, 0.04)):  # try both, then stay on the faster
@@ -442,5 +484,7 @@ def test_adaptive_threads_run_each_phase_on_its_chosen_count(tiny: Any) -> None:
     assert torch.get_num_threads() == before
     steps = handle.fast.config.num_steps
     assert sum(denoise.calls.values()) == 3 * steps - 3  # a chunk's first step is not a sample
-    assert all(c.calls[n] > 0 for c in choosers for n in c.candidates)  # each count was tried
+    assert all(denoise.calls[n] > 0 for n in denoise.candidates)  # it tried each count
+    assert [c.follow for c in choosers] == [denoise, denoise, None]
+    assert all(sum(c.calls.values()) == 3 for c in choosers[:2])  # once per chunk
     assert len(seen) == 3 * steps and all(t == pick for t, pick in seen)
