@@ -13,7 +13,7 @@ and a full-size SmolVLA chunk in the app took 1.5x as long with them (benchmarks
 "The app's queue").
 
 With nobody looking (`watched()` false: no browser connected) the feed renders and shows
-nothing: an idle server with no tab open used to spend about half a core on frames no one
+nothing: an idle server with no tab open spent 0.5-1 core on frames no one
 received (benchmarks/README.md, "An idle server"). A tab that connects first sees the last
 frame shown, then a fresh one within one period.
 """
