@@ -325,85 +325,6 @@ def test_few_threads_restores_the_process_setting(tiny: Any) -> None:
     assert set(seen) == {1} and torch.get_num_threads() == before
 
 
-def test_thread_chooser_tries_both_then_keeps_the_faster_and_reprobes() -> None:
-    c = ThreadChooser("denoise step", many=2, probe_every=4, probe_max=16)
-    times = {2: 0.030, 1: 0.045}  # a quiet CPU: two threads win
-    picks = []
-    for _ in range(40):
-        n = c.pick()
-        picks.append(n)
-        c.record(n, times[n])
-    assert picks[:2] == [2, 1] and c.best == 2
-    probes = [i for i, n in enumerate(picks) if n == 1][1:]
-    assert len(probes) >= 2 and probes[1] - probes[0] > 4  # a losing probe backs off
-    assert "denoise step 2 threads (2: 30 ms, 1: 45 ms)" == c.summary()
-    c.record(c.pick(), 0.300)  # one call with stolen CPU: not a reason to switch
-    assert c.best == 2
-    times = {2: 0.300, 1: 0.060}  # another process takes a core: two threads get 5x slower
-    for _ in range(3):
-        n = c.pick()
-        c.record(n, times[n])
-    assert c.best == 1  # noticed at once from the current choice's own times
-    times = {2: 0.030, 1: 0.045}  # the core is free again: found by a later probe
-    for _ in range(40):
-        n = c.pick()
-        c.record(n, times[n])
-    assert c.best == 2
-
-
-def test_thread_chooser_on_a_quiet_cpu_probes_one_thread_only_every_probe_max_calls() -> None:
-    c = ThreadChooser("vision", many=2, probe_every=4, probe_max=32)
-    times = {2: 0.45, 1: 0.85}  # full-size vision tower on a quiet host [s]
-    picks = []
-    for _ in range(100):
-        n = c.pick()
-        picks.append(n)
-        c.record(n, times[n])
-    probes = [i for i, n in enumerate(picks) if n == 1]
-    assert probes[0] == 1  # both tried first
-    gaps = [b - a for a, b in zip(probes, probes[1:], strict=False)]
-    assert len(gaps) == 3 and min(gaps) > 30, gaps  # 4 calls of 100 on the slower count
-    times = {2: 0.45, 1: 0.30}  # 1 thread got faster (the all-threads time did not move)
-    for _ in range(33):
-        n = c.pick()
-        c.record(n, times[n])
-    assert c.best == 1  # the safety-net probe found it
-
-
-def test_thread_chooser_on_one_thread_keeps_probing_for_a_freed_core() -> None:
-    c = ThreadChooser("vision", many=2, probe_every=4, probe_max=16)
-    times = {2: 2.0, 1: 1.0}  # another process holds a core: 1 thread wins
-    picks = []
-    for _ in range(60):
-        n = c.pick()
-        picks.append(n)
-        c.record(n, times[n])
-    probes = [i for i, n in enumerate(picks) if n == 2][1:]
-    assert [b - a for a, b in zip(probes, probes[1:], strict=False)][:3] == [9, 17, 17]
-    times = {2: 0.45, 1: 1.0}  # the core is free again
-    for _ in range(17):
-        n = c.pick()
-        c.record(n, times[n])
-    assert c.best == 2
-
-
-def test_thread_chooser_after_flipping_to_one_thread_retries_all_after_probe_every() -> None:
-    c = ThreadChooser("denoise step", many=2, probe_every=4, probe_max=32)
-
-    def run(times: dict[int, float], calls: int) -> list[int]:
-        picks = []
-        for _ in range(calls):
-            n = c.pick()
-            picks.append(n)
-            c.record(n, times[n])
-        return picks
-
-    run({2: 0.030, 1: 0.045}, 50)  # quiet: two threads, a probe of one now and then
-    # a core is taken: the two-thread times pass the one-thread estimate and the choice flips
-    # after two calls; the first re-try of two threads comes 4 calls later, not at once
-    assert run({2: 0.300, 1: 0.060}, 8) == [2, 2, 1, 1, 1, 1, 2, 1]
-
-
 def _drive(c: ThreadChooser, times: dict[int, float], calls: int) -> list[int]:
     picks = []
     for _ in range(calls):
@@ -411,6 +332,49 @@ def _drive(c: ThreadChooser, times: dict[int, float], calls: int) -> list[int]:
         picks.append(n)
         c.record(n, times[n])
     return picks
+
+
+def test_thread_chooser_tries_both_then_keeps_the_faster_and_reprobes() -> None:
+    c = ThreadChooser("denoise step", many=2, probe_every=4, probe_max=16)
+    picks = _drive(c, {2: 0.030, 1: 0.045}, 40)  # a quiet CPU: two threads win
+    assert picks[:2] == [2, 1] and c.best == 2
+    probes = [i for i, n in enumerate(picks) if n == 1][1:]
+    assert len(probes) >= 2 and probes[1] - probes[0] > 4  # a losing probe backs off
+    assert "denoise step 2 threads (2: 30 ms, 1: 45 ms)" == c.summary()
+    c.record(c.pick(), 0.300)  # one call with stolen CPU: not a reason to switch
+    assert c.best == 2
+    _drive(c, {2: 0.300, 1: 0.060}, 3)  # another process takes a core: 2 threads 5x slower
+    assert c.best == 1  # noticed at once from the current choice's own times
+    _drive(c, {2: 0.030, 1: 0.045}, 40)  # the core is free again: found by a later probe
+    assert c.best == 2
+
+
+def test_thread_chooser_on_a_quiet_cpu_probes_one_thread_only_every_probe_max_calls() -> None:
+    c = ThreadChooser("vision", many=2, probe_every=4, probe_max=32)
+    picks = _drive(c, {2: 0.45, 1: 0.85}, 100)  # full-size vision tower, quiet host [s]
+    probes = [i for i, n in enumerate(picks) if n == 1]
+    assert probes[0] == 1  # both tried first
+    gaps = [b - a for a, b in zip(probes, probes[1:], strict=False)]
+    assert len(gaps) == 3 and min(gaps) > 30, gaps  # 4 calls of 100 on the slower count
+    _drive(c, {2: 0.45, 1: 0.30}, 33)  # 1 thread got faster (the 2-thread time did not move)
+    assert c.best == 1  # the safety-net probe found it
+
+
+def test_thread_chooser_on_one_thread_keeps_probing_for_a_freed_core() -> None:
+    c = ThreadChooser("vision", many=2, probe_every=4, probe_max=16)
+    picks = _drive(c, {2: 2.0, 1: 1.0}, 60)  # another process holds a core: 1 thread wins
+    probes = [i for i, n in enumerate(picks) if n == 2][1:]
+    assert [b - a for a, b in zip(probes, probes[1:], strict=False)][:3] == [9, 17, 17]
+    _drive(c, {2: 0.45, 1: 1.0}, 17)  # the core is free again
+    assert c.best == 2
+
+
+def test_thread_chooser_after_flipping_to_one_thread_retries_all_after_probe_every() -> None:
+    c = ThreadChooser("denoise step", many=2, probe_every=4, probe_max=32)
+    _drive(c, {2: 0.030, 1: 0.045}, 50)  # quiet: two threads, a probe of one now and then
+    # a core is taken: the two-thread times pass the one-thread estimate and the choice flips
+    # after two calls; the first re-try of two threads comes 4 calls later, not at once
+    assert _drive(c, {2: 0.300, 1: 0.060}, 8) == [2, 2, 1, 1, 1, 1, 2, 1]
 
 
 def test_a_follower_probes_only_when_its_leader_leans_the_other_way() -> None:
