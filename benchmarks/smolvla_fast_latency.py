@@ -142,6 +142,15 @@ def make_inputs(pre: Any, chunk: int, action_dim: int) -> tuple[dict[str, Any], 
     return batch, noise
 
 
+def full_size() -> tuple[Any, Any, dict[str, Any], torch.Tensor]:
+    """The full-size random SmolVLA (seed 0) and its inputs: (policy, postprocessor, batch,
+    noise), as every fast-path benchmark uses them."""
+    config = make_smolvla_config(build_smolvlm_dir("full"), "full")
+    policy, pre, post = make_random_policy(config, seed=0)
+    batch, noise = make_inputs(pre, config.chunk_size, config.max_action_dim)
+    return policy, post, batch, noise
+
+
 def param_mb(policy: Any) -> float:
     return sf.param_bytes(policy) / 2**20  # parameters + packed oneDNN weights
 
@@ -192,9 +201,7 @@ class Busy:
 
 def run(rounds: int, names: list[str], autocast: bool = True, busy: int = 0) -> dict[str, Any]:
     t_build = time.perf_counter()
-    config = make_smolvla_config(build_smolvlm_dir("full"), "full")
-    policy, pre, post = make_random_policy(config, seed=0)
-    batch, noise = make_inputs(pre, config.chunk_size, config.max_action_dim)
+    policy, post, batch, noise = full_size()
     variants = build_variants(policy, names, autocast)
     print(f"built {list(variants)} in {time.perf_counter() - t_build:.0f} s", flush=True)
 

@@ -41,14 +41,9 @@ sys.path.insert(0, str(ROOT))
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 from benchmarks.host import cpu_times, steal_share  # noqa: E402
-from benchmarks.smolvla_fast_latency import make_inputs  # noqa: E402
+from benchmarks.smolvla_fast_latency import full_size  # noqa: E402
 from policy import smolvla_fast as sf  # noqa: E402
 from policy.smolvla_fast_packed import linear, pack  # noqa: E402
-from policy.smolvla_offline import (  # noqa: E402
-    build_smolvlm_dir,
-    make_random_policy,
-    make_smolvla_config,
-)
 
 OUT = ROOT / "benchmarks" / "results" / "smolvla_fast_profile.json"
 #: ops whose rows are split by input shape (the rest are summed over shapes)
@@ -152,9 +147,7 @@ def op_rows(prof: Any, chunks: int) -> list[dict[str, Any]]:
 
 
 def run(preset: str, chunks: int, warm: int) -> dict[str, Any]:
-    config = make_smolvla_config(build_smolvlm_dir("full"), "full")
-    policy, pre, _ = make_random_policy(config, seed=0)
-    batch, noise = make_inputs(pre, config.chunk_size, config.max_action_dim)
+    policy, _, batch, noise = full_size()
     handle = sf.accelerate(policy, preset)
     if handle.fast is None:
         raise SystemExit(f"{preset}: fell back to stock ({handle.fallback_reason})")
