@@ -90,8 +90,7 @@ class CameraFeed:
 
     def _wanted(self) -> bool:
         """True when the feed should render a frame of its own now."""
-        watched = self._watched()
-        return self.enabled and watched and not self._borrowing()
+        return self.enabled and self._watched() and not self._borrowing()
 
     def _run(self) -> None:
         try:

@@ -133,7 +133,7 @@ class Playground:
             on_error=lambda msg: self._on_camera_error(msg),
             rate_hz=config.camera_hz,
             running=lambda: self.runtime.status().state == "running",
-            watched=lambda: len(self.server.get_clients()) > 0,
+            watched=lambda: bool(self.server.get_clients()),
         )
         self._status_loop = RefreshLoop("status-line", 2.0, self._update_status)
 
