@@ -1,19 +1,20 @@
 """Does the app's async action queue run dry during an instruction, driven by SmolVLA on this CPU?
 
-Runs the app's own pieces without a browser, wired as `app.playground.Playground` wires them:
+Runs the app's own pieces without a browser, wired as `app.ui.playground.Playground` wires them:
 `TabletopEnv` + `SimThread` (the 30 Hz control tick) + a `JointTargetDriver` that holds the arm
 between runs + `PolicyRuntime` (its `ThreadWorker`, which renders both cameras itself with
-`app.observe.SnapshotCameras`, and `AsyncController` at threshold g) + the UI `CameraFeed`
+`app.runtime.observe.SnapshotCameras`, and `AsyncController` at threshold g) + the UI `CameraFeed`
 (`--ui-camera-hz`, 4 Hz as `ServeConfig.camera_hz`; 0 = off), which shows the frames the
 policy's worker rendered, as the app does (`--ui-view separate`: renders its own as well, the
 app before it shared them). The checkpoint is a SmolVLA with
-random weights, built once and cached (`policy.smolvla_backend.random_checkpoint`): `--size
+random weights, built once and cached (`policy.smolvla.backend.random_checkpoint`): `--size
 full` (SmolVLM2-500M shapes) or `--size tiny` (quick development runs).
 
 For each `--inference` name (`stock`: lerobot's own path, or a preset of
-`policy.smolvla_fast.PRESETS`), repeated `--repeats` times in alternation (A B A B ...): load the
-checkpoint, wait until the fast path serves (the warm-up [s]), reset the scene to `--seed`, run
-`--instruction` for `--seconds` of wall time, hold the arm, free the policy. Reported per preset:
+`policy.smolvla.fast.accelerate.PRESETS`), repeated `--repeats` times in alternation (A B A B ...):
+load the checkpoint, wait until the fast path serves (the warm-up [s]), reset the scene to
+`--seed`, run `--instruction` for `--seconds` of wall time, hold the arm, free the policy. Reported
+per preset:
 
 - chunk latency [s]: observation taken on the sim thread -> chunk ready on the worker thread
   (`AsyncController.latencies_s`, measured by the `ThreadWorker`; the controller sees it at the
@@ -23,7 +24,7 @@ checkpoint, wait until the fast path serves (the warm-up [s]), reset the scene t
   around the runtime's own worker hooks;
 - the steady-state limit: with one worker and g >= 0.5 the queue never runs dry only if a chunk
   takes <= min(floor(g H), H / 2) / 30 Hz (H = 50: 0.83 s), next to the idle share
-  `policy.limits.predicted_idle_fraction` predicts at the median latency;
+  `policy.runtime.limits.predicted_idle_fraction` predicts at the median latency;
 - `ControllerStatus`: idle ticks (queue empty after the first chunk), startup ticks, actions
   executed, chunks received, errors; idle % = idle / (executed + idle);
 - `SimThread.stats()`: late ticks, tick rate [Hz];
@@ -62,18 +63,18 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import torch  # noqa: E402
 
-from app.camera_feed import CameraFeed  # noqa: E402
-from app.drivers import JointTargetDriver  # noqa: E402
-from app.policy_runtime import PolicyRuntime  # noqa: E402
-from app.sim_thread import Call, Reset, SimEvent, SimThread  # noqa: E402
+from app.runtime.drivers import JointTargetDriver  # noqa: E402
+from app.runtime.policy_runtime import PolicyRuntime  # noqa: E402
+from app.runtime.sim_thread import Call, Reset, SimEvent, SimThread  # noqa: E402
+from app.ui.camera_feed import CameraFeed  # noqa: E402
 from benchmarks.host import cpu_times, steal_share  # noqa: E402
-from policy.client import AsyncConfig  # noqa: E402
-from policy.instructions import parse_instruction  # noqa: E402
-from policy.limits import predicted_idle_fraction  # noqa: E402
-from policy.smolvla_backend import SmolVLABackend, load_policy_spec, random_checkpoint  # noqa: E402
-from policy.smolvla_fast import PRESETS  # noqa: E402
+from policy.expert.instructions import parse_instruction  # noqa: E402
+from policy.runtime.controller import AsyncConfig  # noqa: E402
+from policy.runtime.limits import predicted_idle_fraction  # noqa: E402
+from policy.runtime.workers import ContinuingPolicy, Prepare, ThreadWorker  # noqa: E402
+from policy.smolvla.backend import SmolVLABackend, load_policy_spec, random_checkpoint  # noqa: E402
+from policy.smolvla.fast.accelerate import PRESETS  # noqa: E402
 from policy.types import ActionChunk, Observation, Policy  # noqa: E402
-from policy.workers import ContinuingPolicy, Prepare, ThreadWorker  # noqa: E402
 from scenes.env import TabletopEnv  # noqa: E402
 from scenes.tabletop import CONTROL_HZ  # noqa: E402
 

@@ -1,14 +1,14 @@
 """Our async client against lerobot 0.6.1's own client, on the same lerobot server (issue 4).
 
 The same work for both: lerobot's real `PolicyServer` (gRPC, a subprocess per latency) serves
-the tiny random SmolVLA built offline (`tiny_checkpoint`); the robot is `policy.simso100.
+the tiny random SmolVLA built offline (`tiny_checkpoint`); the robot is `policy.bridge.simso100.
 SimSO100` (our MuJoCo tabletop as a lerobot `Robot`, SO-100 units, 2 x 256 px camera frames);
 H = 50 actions per chunk, 30 fps, threshold g = 0.7 (lerobot's `chunk_size_threshold`),
 `weighted_average` merging, both paced by lerobot's rule (sleep 1/fps minus the loop's time).
 
 - theirs: `lerobot.async_inference.robot_client.RobotClient`, unchanged but for counters
   (a subclass that counts control-loop ticks, empty-queue ticks, observations and chunks);
-- ours: `policy.client.AsyncController` + `ThreadWorker` + `policy.lerobot_remote.
+- ours: `policy.runtime.controller.AsyncController` + `ThreadWorker` + `policy.bridge.remote.
   LeRobotRemotePolicy` (one observation per request, `must_go`), in the same kind of loop.
 
 Compute latency L: the server subprocess subclasses `PolicyServer` and pads
@@ -20,7 +20,7 @@ of a `GetActions` call, whose time includes the wait for an observation).
 Per run, counted from the first executed action for `--seconds` of wall time: control ticks,
 idle ticks (the queue empty), actions executed per second, chunks, observations sent, the chunk
 latency (observation captured -> chunk on the client), next to the single-worker limit
-(`policy.limits`) at the measured latency. Runs alternate ours, theirs at each latency.
+(`policy.runtime.limits`) at the measured latency. Runs alternate ours, theirs at each latency.
 
     .venv/bin/python benchmarks/async_lerobot.py [--seconds 25] [--latencies 0 0.3 0.8 1.2 1.5]
 
@@ -164,7 +164,7 @@ class Run:
 def _summarise(
     client: str, latency_s: float, server: ServerProcess, counts: dict, latencies: list[float]
 ) -> Run:
-    from policy.limits import predicted_actions_per_s, predicted_idle_ticks
+    from policy.runtime.limits import predicted_actions_per_s, predicted_idle_ticks
 
     seconds = counts["t_end"] - counts["t_first"]
     lat = float(np.mean(latencies)) if latencies else float("nan")
@@ -207,7 +207,7 @@ def run_lerobot(server: ServerProcess, pretrained: Path, seconds: float) -> Run:
     from lerobot.async_inference.configs import RobotClientConfig
     from lerobot.async_inference.robot_client import RobotClient
 
-    from policy.simso100 import SimSO100Config
+    from policy.bridge.simso100 import SimSO100Config
 
     counts, latencies = _new_counts(), []
 
@@ -274,11 +274,11 @@ def run_lerobot(server: ServerProcess, pretrained: Path, seconds: float) -> Run:
 
 # ---- ours: AsyncController + ThreadWorker + LeRobotRemotePolicy ------------------------------
 def run_ours(server: ServerProcess, pretrained: Path, seconds: float) -> Run:
-    from policy.client import AsyncConfig, AsyncController
-    from policy.lerobot_remote import LeRobotRemotePolicy
-    from policy.simso100 import SimSO100, SimSO100Config
+    from policy.bridge.remote import LeRobotRemotePolicy
+    from policy.bridge.simso100 import SimSO100, SimSO100Config
+    from policy.runtime.controller import AsyncConfig, AsyncController
+    from policy.runtime.workers import ThreadWorker
     from policy.types import Observation
-    from policy.workers import ThreadWorker
     from scenes.so100 import FEATURE_NAMES
 
     counts = _new_counts()
@@ -336,8 +336,8 @@ def run_ours(server: ServerProcess, pretrained: Path, seconds: float) -> Run:
 def warm_up(server: ServerProcess, pretrained: Path, calls: int = WARM_UP_CALLS) -> None:
     """Load the policy on the server and run it a few times: a fresh server's first chunks
     are slow, and would otherwise land in the first run measured."""
-    from policy.lerobot_remote import LeRobotRemotePolicy
-    from policy.simso100 import SimSO100, SimSO100Config
+    from policy.bridge.remote import LeRobotRemotePolicy
+    from policy.bridge.simso100 import SimSO100, SimSO100Config
     from policy.types import Observation
     from scenes.so100 import FEATURE_NAMES
 
@@ -390,7 +390,7 @@ def main() -> None:
         serve(int(args.serve[0]), float(args.serve[1]), args.timing_log)
         return
 
-    from policy.smolvla_backend import tiny_checkpoint
+    from policy.smolvla.backend import tiny_checkpoint
 
     pretrained = tiny_checkpoint()
     runs: list[Run] = []
@@ -423,7 +423,7 @@ def main() -> None:
         "aggregate": AGGREGATE,
         "seconds": args.seconds,
         "repeats": args.repeats,
-        "policy": "tiny random SmolVLA (policy.smolvla_backend.tiny_checkpoint)",
+        "policy": "tiny random SmolVLA (policy.smolvla.backend.tiny_checkpoint)",
         "cameras": list(CAMERAS),
         "cpu_count": os.cpu_count(),
         "load_avg_1min_at_end": os.getloadavg()[0],

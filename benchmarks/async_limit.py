@@ -3,7 +3,7 @@
 Sweeps compute latency L x threshold g with a trivial policy (a straight joint-space line,
 continued from the measured joints, H = 50) on a perfectly tracking arm, step-locked at 30 Hz
 (`InlineWorker`): no physics, so only the scheduler is measured. Reports, after the first
-chunk's wait, the idle ticks and actions per second against `policy.limits`.
+chunk's wait, the idle ticks and actions per second against `policy.runtime.limits`.
 
     .venv/bin/python benchmarks/async_limit.py [--seconds 60]
 
@@ -20,15 +20,15 @@ from pathlib import Path
 
 import numpy as np
 
-from policy.client import AsyncConfig, AsyncController
-from policy.limits import (
+from policy.runtime.controller import AsyncConfig, AsyncController
+from policy.runtime.limits import (
     LinePolicy,
     delay_ticks,
     predicted_actions_per_s,
     predicted_idle_fraction,
 )
+from policy.runtime.workers import InlineWorker
 from policy.types import Observation
-from policy.workers import InlineWorker
 
 FPS = 30
 H = 50

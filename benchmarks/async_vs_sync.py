@@ -1,12 +1,12 @@
 """Asynchronous against synchronous inference with the scripted expert, next to the limit.
 
 For each task, compute latency L and threshold g (g = 0 is synchronous), runs seeded episodes
-through `app.rollout.run_episode` (step-locked latency: sim time, not wall clock) and reports
-success rate, mean completion time, idle ticks and chunks, next to the single-worker limit of
-`policy.limits`: the predicted idle ticks, and the best possible completion time of each seed
-(its synchronous execution time, i.e. sync time minus sync waiting, plus one latency D / fps).
+through `app.runtime.rollout.run_episode` (step-locked latency: sim time, not wall clock) and
+reports success rate, mean completion time, idle ticks and chunks, next to the single-worker limit
+of `policy.runtime.limits`: the predicted idle ticks, and the best possible completion time of each
+seed (its synchronous execution time, i.e. sync time minus sync waiting, plus one latency D / fps).
 The predicted idle ticks are exact for a run of as many actions as the episode executed
-(`policy.limits.predicted_idle_ticks`: the startup and the last, partial chunk included).
+(`policy.runtime.limits.predicted_idle_ticks`: the startup and the last, partial chunk included).
 
     .venv/bin/python benchmarks/async_vs_sync.py [--episodes 10] [--workers 2]
 
@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from policy.limits import delay_ticks, predicted_idle_fraction, predicted_idle_ticks
+from policy.runtime.limits import delay_ticks, predicted_idle_fraction, predicted_idle_ticks
 
 FPS = 30
 H = 50
@@ -65,7 +65,7 @@ _WORKER: dict[str, object] = {}
 
 
 def _init() -> None:
-    from policy.expert import ScriptedExpert
+    from policy.expert.scripted import ScriptedExpert
     from scenes.env import TabletopEnv
 
     env = TabletopEnv()
@@ -73,7 +73,7 @@ def _init() -> None:
 
 
 def _run(job: tuple[str, float, float, int]) -> Run:
-    from app.rollout import run_episode
+    from app.runtime.rollout import run_episode
     from scenes.tasks import TaskSpec
 
     spec, latency_s, g, seed = job

@@ -53,7 +53,7 @@ INSTRUCTIONS = (
 def _clients_main(port: int, n: int, drag: dict, seconds: float, out: Any) -> None:
     """Child process: the teleop client first (so the server can give it the seat), then the
     stalled one and the watchers; a snapshot of the counters every second on `out`."""
-    from app.headless_client import ClientPlan, GizmoDrag, HeadlessClients
+    from tests.support.headless_client import ClientPlan, GizmoDrag, HeadlessClients
 
     teleop = HeadlessClients(port, 1, plans=[ClientPlan(drag=GizmoDrag(**drag))])
     teleop.wait_first_frames()
@@ -101,9 +101,9 @@ def main() -> None:
     if args.clients < 3:
         raise SystemExit("--clients must be at least 3 (a driver, a stalled tab, a watcher)")
 
-    from app.playground import Playground, ServeConfig
-    from app.sim_thread import Reset
-    from app.teleop_panel import GIZMO
+    from app.runtime.sim_thread import Reset
+    from app.ui.panels.teleop import GIZMO
+    from app.ui.playground import Playground, ServeConfig
 
     app = Playground(ServeConfig(port=0, teacher_passcode="bench-passcode"))
     app.start()

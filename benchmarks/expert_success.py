@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from policy.expert import ScriptedExpert
+from policy.expert.scripted import ScriptedExpert
 from policy.types import Observation
 from scenes.env import TabletopEnv
 from scenes.tabletop import CONTROL_HZ

@@ -28,9 +28,9 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from app.headless_client import HeadlessClients  # noqa: E402
-from app.playground import Playground, ServeConfig  # noqa: E402
+from app.ui.playground import Playground, ServeConfig  # noqa: E402
 from benchmarks.host import cpu_times, steal_share  # noqa: E402
+from tests.support.headless_client import HeadlessClients  # noqa: E402
 
 OUT = Path(__file__).resolve().parent / "results" / "idle_serve.json"
 

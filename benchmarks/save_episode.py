@@ -1,7 +1,7 @@
 """Save time of one 20 s episode (600 frames at 30 Hz, cameras top + wrist at 256 x 256).
 
 Records sim state for 600 control ticks of a real `TabletopEnv` (a slow sweep of the arm), then
-saves it through `policy.dataset.DatasetWriter` the way the browser recorder does (render after
+saves it through `policy.data.writer.DatasetWriter` the way the browser recorder does (render after
 recording), and, for comparison, from already rendered frames with sequential and parallel
 (process pool) video encoding. Prints a table [s] and writes benchmarks/results/save_episode.json.
 
@@ -23,7 +23,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
 
-from policy.dataset import DatasetWriter, EpisodeTiming, Frame  # noqa: E402
+from policy.data.writer import DatasetWriter, EpisodeTiming, Frame  # noqa: E402
 from policy.features import CAMERAS, FPS, IMAGE_SIZE  # noqa: E402
 from scenes.env import TabletopEnv  # noqa: E402
 from scenes.render import CameraRenderer  # noqa: E402

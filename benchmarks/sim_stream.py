@@ -16,8 +16,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from app.headless_client import HeadlessClients  # noqa: E402
-from app.playground import Playground, ServeConfig  # noqa: E402
+from app.ui.playground import Playground, ServeConfig  # noqa: E402
+from tests.support.headless_client import HeadlessClients  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 

@@ -51,7 +51,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 from benchmarks.host import cpu_times, steal_share  # noqa: E402
 from policy import smolvla_fast as sf  # noqa: E402
 from policy.features import CAMERAS, STATE, image_key  # noqa: E402
-from policy.smolvla_offline import (  # noqa: E402
+from policy.smolvla.offline import (  # noqa: E402
     build_smolvlm_dir,
     make_random_policy,
     make_smolvla_config,

@@ -43,7 +43,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 from benchmarks.host import cpu_times, steal_share  # noqa: E402
 from benchmarks.smolvla_fast_latency import full_size  # noqa: E402
 from policy import smolvla_fast as sf  # noqa: E402
-from policy.smolvla_fast_packed import linear, pack  # noqa: E402
+from policy.smolvla.fast.packed import linear, pack  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "results" / "smolvla_fast_profile.json"
 #: ops whose rows are split by input shape (the rest are summed over shapes)

@@ -1,7 +1,7 @@
 """SmolVLA on this CPU: per-chunk inference latency and peak memory of the FULL-size
 architecture, and training steps per second of the tiny and full-size models.
 
-Inference: random weights at SmolVLM2-500M's shapes (`policy.smolvla_offline` 'full'), cameras
+Inference: random weights at SmolVLM2-500M's shapes (`policy.smolvla.offline` 'full'), cameras
 `top` and `wrist` at 256 x 256, a 50-step chunk, 10 flow steps, through lerobot's stock call
 path (preprocessor -> `predict_action_chunk` -> postprocessor). One warm-up call, then
 `--repeats` timed calls: median, min, max, IQR [s]. Peak memory: the process's resident-set
@@ -37,7 +37,7 @@ import numpy as np
 import torch
 
 from policy.features import ACTION, CAMERAS, STATE, image_key
-from policy.smolvla_offline import (
+from policy.smolvla.offline import (
     build_smolvlm_dir,
     make_random_policy,
     make_smolvla_config,

@@ -28,10 +28,10 @@ import numpy as np
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from app.camera_feed import CameraFeed  # noqa: E402
-from app.recorder import Recorder  # noqa: E402
-from app.sim_thread import SimThread  # noqa: E402
-from app.teleop import TeleopDriver  # noqa: E402
+from app.runtime.recorder import Recorder  # noqa: E402
+from app.runtime.sim_thread import SimThread  # noqa: E402
+from app.runtime.teleop import TeleopDriver  # noqa: E402
+from app.ui.camera_feed import CameraFeed  # noqa: E402
 from scenes.env import TabletopEnv  # noqa: E402
 
 OUT = Path(__file__).resolve().parent / "results" / "teleop_record.json"

@@ -19,7 +19,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from app.playground import Playground, ServeConfig  # noqa: E402
+from app.ui.playground import Playground, ServeConfig  # noqa: E402
 from tests.browser import (  # noqa: E402
     browser_page,
     browser_pages,

@@ -16,7 +16,7 @@ import sys
 import numpy as np
 from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
 
-from policy.dataset import DatasetWriter
+from policy.data.writer import DatasetWriter
 from scenes.env import TabletopEnv
 
 data_dir, mode = sys.argv[1], sys.argv[2]

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.playground import Playground, ServeConfig
+from app.ui.playground import Playground, ServeConfig
 
 data_dir, mode = Path(sys.argv[1]), sys.argv[2]
 app = Playground(ServeConfig(host="127.0.0.1", port=0, data_dir=data_dir))

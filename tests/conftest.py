@@ -23,7 +23,7 @@ def artifacts() -> Path:
 
 @pytest.fixture
 def playground(tmp_path: Path) -> Iterator:
-    from app.playground import Playground, ServeConfig
+    from app.ui.playground import Playground, ServeConfig
 
     app = Playground(ServeConfig(host="127.0.0.1", port=0, data_dir=tmp_path / "data"))
     app.start()
@@ -47,7 +47,7 @@ def held_fast_path(monkeypatch: pytest.MonkeyPatch) -> Iterator:
     look at the app while stock serves); released at teardown in any case."""
     import threading
 
-    from policy import smolvla_fast as sf
+    from policy.smolvla.fast import accelerate as sf
 
     release = threading.Event()
     accelerate = sf.accelerate

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from app.access import PASSCODE_ENV, is_loopback, resolve_passcode
+from app.classroom.gate import PASSCODE_ENV, is_loopback, resolve_passcode
 
 
 @pytest.mark.parametrize(
@@ -43,7 +43,7 @@ def test_passcode_from_flag_then_environment(monkeypatch: pytest.MonkeyPatch) ->
 
 
 def test_a_short_passcode_is_one_clear_line(capsys: pytest.CaptureFixture[str]) -> None:
-    from app.cli import main
+    from app.cli.main import main
 
     assert main(["serve", "--port", "0", "--teacher-passcode", "ab"]) == 2
     err = capsys.readouterr().err.strip()

@@ -11,9 +11,9 @@ import urllib.request
 
 import numpy as np
 
-from app.headless_client import HeadlessClients
-from app.playground import Playground, ServeConfig
-from app.serve import _port_busy
+from app.cli.serve import _port_busy
+from app.ui.playground import Playground, ServeConfig
+from tests.support.headless_client import HeadlessClients
 
 
 def _get(url: str) -> str:
@@ -76,7 +76,7 @@ def test_missing_opengl_gets_a_clear_message() -> None:
     env = {k: v for k, v in os.environ.items() if k != "PYOPENGL_PLATFORM"}
     env["MUJOCO_GL"] = "osmesa"  # no OSMesa here: MuJoCo cannot load GL
     r = subprocess.run(
-        [sys.executable, "-m", "app.cli", "serve", "--port", "0"],
+        [sys.executable, "-m", "app.cli.main", "serve", "--port", "0"],
         env=env,
         capture_output=True,
         text=True,

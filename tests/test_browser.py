@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.playground import Playground
+from app.ui.playground import Playground
 from tests.browser import (
     browser_page,
     close_notifications,

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.playground import Playground, ServeConfig
+from app.ui.playground import Playground, ServeConfig
 from tests.browser import (
     browser_pages,
     close_notifications,

@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.playground import Playground
-from app.teleop_panel import GIZMO
-from policy.dataset_store import list_datasets
+from app.ui.panels.teleop import GIZMO
+from app.ui.playground import Playground
+from policy.data.store import list_datasets
 from tests.browser import (
     browser_page,
     close_notifications,

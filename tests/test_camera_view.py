@@ -9,9 +9,9 @@ from pathlib import Path
 
 import numpy as np
 
-from app.headless_client import HeadlessClients
-from app.playground import Playground, ServeConfig
+from app.ui.playground import Playground, ServeConfig
 from tests.browser import wait_until
+from tests.support.headless_client import HeadlessClients
 
 
 def test_the_camera_panel_shows_the_policys_own_frames_while_it_runs(tmp_path: Path) -> None:

@@ -9,12 +9,12 @@ import time
 import numpy as np
 import pytest
 
-from policy.client import AsyncConfig, AsyncController, ControllerStatus
-from policy.latency import LatencyPolicy
-from policy.limits import delay_ticks, predicted_idle_fraction
-from policy.queue import UnknownAggregateError
+from policy.runtime.controller import AsyncConfig, AsyncController, ControllerStatus
+from policy.runtime.latency import LatencyPolicy
+from policy.runtime.limits import delay_ticks, predicted_idle_fraction
+from policy.runtime.queue import UnknownAggregateError
+from policy.runtime.workers import InferenceWorker, InlineWorker, ThreadWorker
 from policy.types import ActionChunk, Observation
-from policy.workers import InferenceWorker, InlineWorker, ThreadWorker
 
 FPS = 30
 STEP = np.array([0.5, -0.25, 0.1, 0.0, 0.2, 0.3])  # (6,) SO-100 units per action

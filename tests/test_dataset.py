@@ -15,12 +15,12 @@ import numpy as np
 import pytest
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-from policy.dataset import (
+from policy.data.store import list_datasets, recover_dataset, trash_dataset
+from policy.data.writer import (
     DatasetNameError,
     DatasetWriter,
     EmptyEpisodeError,
 )
-from policy.dataset_store import list_datasets, recover_dataset, trash_dataset
 from policy.features import ACTION, FPS, IMAGE_SIZE, ROBOT_TYPE, STATE, dataset_features
 from scenes.env import TabletopEnv
 

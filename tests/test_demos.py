@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-from app.cli import main
+from app.cli.main import main
 from policy.features import ACTION, FPS, STATE, image_key
 from scenes.so100 import FEATURE_NAMES
 

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from app.cli import main
+from app.cli.main import main
 
 
 def _eval(capsys: pytest.CaptureFixture[str], *args: str) -> dict:

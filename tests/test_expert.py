@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from policy.expert import ScriptedExpert
-from policy.instructions import InstructionError
+from policy.expert.instructions import InstructionError
+from policy.expert.scripted import ScriptedExpert
 from policy.types import ActionChunk, Observation
 from scenes.env import TabletopEnv
 from scenes.ik import ArmIK, fingers_down_quat
@@ -161,7 +161,7 @@ def test_expert_succeeds_under_async_inference(
     """Replanned every 15 ticks from 9-tick-old states (g = 0.7, L = 0.3 s), the expert keeps
     moving: no stall from plans that restart, and it finishes about as fast as synchronously
     (sync execution time + one latency, with a margin)."""
-    from app.rollout import run_episode as rollout
+    from app.runtime.rollout import run_episode as rollout
 
     task = make_task(name, *args)
     sync = rollout(env, task, expert, seed=seed, latency_s=0.0, threshold=0.0)
@@ -209,7 +209,7 @@ def test_sort_under_latency_is_as_fast_as_the_best_schedule(
     """At L = 0.8 s (two chunks in flight per grasp) the replans continue the queue instead
     of splicing out of phase: sort finishes within 5% of the synchronous execution time plus
     one latency (it took 14.8 s against 10.7 s when chunks were merged out of phase)."""
-    from app.rollout import run_episode as rollout
+    from app.runtime.rollout import run_episode as rollout
 
     task = make_task("sort")
     sync = rollout(env, task, expert, seed=0, latency_s=0.0, threshold=0.0)
@@ -222,8 +222,8 @@ def test_the_app_latency_wrapper_passes_the_queue_on(
     env: TabletopEnv, expert: ScriptedExpert
 ) -> None:
     """The app's added-latency wrapper continues queues as the expert does (not a plain replan)."""
-    from policy.latency import LatencyPolicy
-    from policy.workers import ContinuingPolicy
+    from policy.runtime.latency import LatencyPolicy
+    from policy.runtime.workers import ContinuingPolicy
 
     obs = _start(env, "sort", "sort the cubes by colour")
     plan = expert.infer(obs).actions

@@ -7,7 +7,7 @@ import threading
 import time
 from pathlib import Path
 
-from app.playground import Playground, ServeConfig
+from app.ui.playground import Playground, ServeConfig
 
 
 def test_warm_up_does_not_block_the_tick_and_shows_in_the_panel(

@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from policy.finetune import (
+from policy.train.data import complete_checkpoints
+from policy.train.job import (
     FinetuneBusy,
     FinetuneJob,
     FinetuneRequest,
@@ -18,7 +19,6 @@ from policy.finetune import (
     finetune_running,
     parse_step,
 )
-from policy.finetune_data import complete_checkpoints
 from tests.test_train_offline import synthetic_images, write_dataset
 
 
@@ -62,7 +62,7 @@ def test_no_episodes_is_refused_before_starting(tmp_path: Path, cache: Path) -> 
 
 
 def test_cli_refuses_no_episodes(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
-    from app.cli import main
+    from app.cli.main import main
 
     code = main(["finetune", "--dataset", str(tmp_path / "nope"), "--out", str(tmp_path / "o")])
     assert code == 2 and "record some demos first" in capsys.readouterr().err
@@ -74,7 +74,7 @@ def test_finetune_five_steps_and_the_checkpoint_loads(
 ) -> None:
     from lerobot.policies.smolvla import SmolVLAPolicy
 
-    from policy.smolvla_backend import SmolVLABackend
+    from policy.smolvla.backend import SmolVLABackend
     from policy.types import Observation
 
     out = tmp_path / "run"
@@ -101,7 +101,7 @@ def test_finetune_five_steps_and_the_checkpoint_loads(
 def test_cancel_keeps_checkpoints_and_a_second_finetune_is_refused(
     dataset: Path, cache: Path, tmp_path: Path
 ) -> None:
-    from policy.smolvla_backend import SmolVLABackend
+    from policy.smolvla.backend import SmolVLABackend
 
     lock, out = tmp_path / "lock", tmp_path / "long"
     job = FinetuneJob(

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 import viser
 
-from app.finetune_panel import FinetunePanel
-from app.policy_runtime import PolicyRuntime
-from policy.client import AsyncConfig
-from policy.dataset import DatasetWriter
-from policy.expert import ScriptedExpert
+from app.runtime.policy_runtime import PolicyRuntime
+from app.ui.panels.finetune import FinetunePanel
+from policy.data.writer import DatasetWriter
+from policy.expert.scripted import ScriptedExpert
+from policy.runtime.controller import AsyncConfig
 from scenes.env import TabletopEnv
 from tests.test_train_offline import synthetic_images
 
@@ -71,7 +71,7 @@ def test_start_without_datasets_is_refused(panel_env) -> None:
 
 @pytest.mark.slow
 def test_finetune_from_the_panel_then_use_and_evaluate(panel_env, monkeypatch) -> None:
-    import policy.finetune as finetune
+    import policy.train.job as finetune
 
     panel, data, messages, changed, runtime = panel_env
     monkeypatch.setattr(finetune, "DEFAULT_CACHE", data.parent / "cache")

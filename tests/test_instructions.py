@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from policy.instructions import InstructionError, parse_instruction
+from policy.expert.instructions import InstructionError, parse_instruction
 from scenes.tasks import TASKS, TaskSpec
 
 UNDERSTOOD = [

@@ -13,11 +13,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.observe import SnapshotCameras, observation
-from policy.client import AsyncConfig, AsyncController
-from policy.lerobot_remote import LeRobotRemotePolicy, UntrustedPeerError, parse_address
-from policy.smolvla_offline import build_random_pretrained
-from policy.workers import InlineWorker
+from app.runtime.observe import SnapshotCameras, observation
+from policy.bridge.remote import LeRobotRemotePolicy, UntrustedPeerError, parse_address
+from policy.runtime.controller import AsyncConfig, AsyncController
+from policy.runtime.workers import InlineWorker
+from policy.smolvla.offline import build_random_pretrained
 from scenes.env import TabletopEnv
 
 

@@ -1,14 +1,20 @@
-"""`policy.limits`: the single-worker limit, exact for finite runs, against the controller."""
+"""`policy.runtime.limits`: the single-worker limit, exact for finite runs, against the
+controller."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from policy.client import AsyncConfig, AsyncController
-from policy.limits import LinePolicy, delay_ticks, predicted_idle_fraction, predicted_idle_ticks
+from policy.runtime.controller import AsyncConfig, AsyncController
+from policy.runtime.limits import (
+    LinePolicy,
+    delay_ticks,
+    predicted_idle_fraction,
+    predicted_idle_ticks,
+)
+from policy.runtime.workers import InlineWorker
 from policy.types import Observation
-from policy.workers import InlineWorker
 
 FPS = 30
 H = 50

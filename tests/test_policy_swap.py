@@ -9,12 +9,12 @@ from pathlib import Path
 
 import numpy as np
 
-from app.policy_catalog import find_checkpoints, policy_choices, quick_eval
-from app.policy_runtime import PolicyRuntime
-from policy.client import AsyncConfig
-from policy.expert import ScriptedExpert
-from policy.smolvla_backend import SmolVLABackend
-from policy.smolvla_offline import build_random_pretrained
+from app.runtime.catalog import find_checkpoints, policy_choices, quick_eval
+from app.runtime.policy_runtime import PolicyRuntime
+from policy.expert.scripted import ScriptedExpert
+from policy.runtime.controller import AsyncConfig
+from policy.smolvla.backend import SmolVLABackend
+from policy.smolvla.offline import build_random_pretrained
 from scenes.env import TabletopEnv
 
 

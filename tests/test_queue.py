@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from policy.queue import (
+from policy.runtime.queue import (
     AGGREGATE_FUNCTIONS,
     ActionQueue,
     MergeReport,

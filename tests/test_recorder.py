@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-from app.playground import Playground
-from app.recorder import RecorderError
-from app.sim_thread import SetPaused
-from policy.dataset import EmptyEpisodeError
-from policy.dataset_store import list_datasets
+from app.runtime.recorder import RecorderError
+from app.runtime.sim_thread import SetPaused
+from app.ui.playground import Playground
+from policy.data.store import list_datasets
+from policy.data.writer import EmptyEpisodeError
 from policy.features import ACTION, FPS, IMAGE_SIZE, STATE, dataset_features
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from app.roles import AccessConfig, AccessControl, NotAllowed, Right, Role
+from app.classroom.roles import AccessConfig, AccessControl, NotAllowed, Right, Role
 
 
 class Clock:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.rollout import EpisodeResult, run_episode
+from app.runtime.rollout import EpisodeResult, run_episode
 from policy.types import ActionChunk, Observation
 from scenes.env import TabletopEnv
 from scenes.so100 import MOTOR_NAMES

@@ -10,7 +10,7 @@ import pytest
 from lerobot.robots import make_robot_from_config
 from lerobot.utils.feature_utils import hw_to_dataset_features
 
-from policy.simso100 import SimSO100, SimSO100Config
+from policy.bridge.simso100 import SimSO100, SimSO100Config
 from scenes.so100 import FEATURE_NAMES
 
 
@@ -24,7 +24,7 @@ class FakeClock:
 
 def _robot(tmp_path: Path, cameras: tuple[str, ...] = ()) -> tuple[SimSO100, FakeClock]:
     config = SimSO100Config(cameras=cameras, image_size=32, calibration_dir=tmp_path)
-    robot = make_robot_from_config(config)  # lerobot's factory finds policy.simso100.SimSO100
+    robot = make_robot_from_config(config)  # lerobot's factory finds simso100.SimSO100
     assert isinstance(robot, SimSO100)
     clock = FakeClock()
     robot.clock = clock

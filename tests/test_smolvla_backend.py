@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 import torch
 
-from policy import smolvla_fast as sf
-from policy.checkpoint import CheckpointError, CheckpointMismatch, resolve_checkpoint
-from policy.smolvla_backend import SmolVLABackend, load_policy_spec
-from policy.smolvla_offline import build_random_pretrained
+from policy.smolvla.backend import SmolVLABackend, load_policy_spec
+from policy.smolvla.checkpoint import CheckpointError, CheckpointMismatch, resolve_checkpoint
+from policy.smolvla.fast import accelerate as sf
+from policy.smolvla.offline import build_random_pretrained
 from policy.types import Observation
 from scenes.so100 import so100_limits
 from tests.test_train_offline import synthetic_images
@@ -199,7 +199,7 @@ def test_a_failing_fast_path_stays_stock_and_says_why(
 ) -> None:
     changed = (*sf.EXPECTED["expert_cache"], sf.Expect("model.vlm_with_expert.fused_kv_cache"))
     monkeypatch.setitem(sf.EXPECTED, "expert_cache", changed)
-    with caplog.at_level(logging.WARNING, logger="policy.smolvla_fast_switch"):
+    with caplog.at_level(logging.WARNING, logger="policy.smolvla.fast.switch"):
         backend = SmolVLABackend.load(tiny_ckpt)
         assert not backend.fast.wait(timeout=120)
     status = backend.speed_status()

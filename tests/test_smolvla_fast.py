@@ -18,13 +18,13 @@ import numpy as np
 import pytest
 import torch
 
-from policy import smolvla_fast as sf
 from policy.features import CAMERAS, STATE, image_key
-from policy.smolvla_fast import PackedLinear
-from policy.smolvla_fast_expert import ExpertStep
-from policy.smolvla_fast_packed import fuse_vision_layers
-from policy.smolvla_fast_threads import few_threads
-from policy.smolvla_offline import build_smolvlm_dir, make_random_policy, make_smolvla_config
+from policy.smolvla.fast import accelerate as sf
+from policy.smolvla.fast.accelerate import PackedLinear
+from policy.smolvla.fast.expert_step import ExpertStep
+from policy.smolvla.fast.packed import fuse_vision_layers
+from policy.smolvla.fast.threads import few_threads
+from policy.smolvla.offline import build_smolvlm_dir, make_random_policy, make_smolvla_config
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -4,7 +4,7 @@ choosers wired into a real (tiny) SmolVLA are tested in test_smolvla_fast.py."""
 
 from __future__ import annotations
 
-from policy.smolvla_fast_threads import ThreadChooser
+from policy.smolvla.fast.threads import ThreadChooser
 
 
 def _drive(c: ThreadChooser, times: dict[int, float], calls: int) -> list[int]:

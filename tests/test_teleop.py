@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from app.teleop import TeleopDriver
+from app.runtime.teleop import TeleopDriver
 from scenes.env import TabletopEnv
 from scenes.so100 import JOINT_RANGES_RAD, so100_limits
 

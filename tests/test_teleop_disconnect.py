@@ -9,10 +9,10 @@ import time
 
 import numpy as np
 
-from app.headless_client import ClientPlan, GizmoDrag, HeadlessClients
-from app.playground import Playground
-from app.teleop_panel import GIZMO
+from app.ui.panels.teleop import GIZMO
+from app.ui.playground import Playground
 from tests.browser import wait_until as _wait
+from tests.support.headless_client import ClientPlan, GizmoDrag, HeadlessClients
 
 
 def test_only_the_dragging_browser_leaving_drops_the_target(playground: Playground) -> None:
@@ -84,7 +84,7 @@ def test_a_stalled_browser_does_not_slow_the_others(playground: Playground) -> N
 def test_a_spectators_drag_moves_nothing(tmp_path) -> None:
     """Roles on, teleop active: a watching browser's gizmo drag (start, updates, end) never
     becomes a target, not even its drop pose."""
-    from app.playground import ServeConfig
+    from app.ui.playground import ServeConfig
 
     app = Playground(ServeConfig(port=0, data_dir=tmp_path / "data", teacher_passcode="4321"))
     app.start()

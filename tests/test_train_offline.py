@@ -14,9 +14,9 @@ from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 from lerobot.policies.factory import make_pre_post_processors
 from lerobot.policies.smolvla import SmolVLAPolicy
 
-from policy.dataset import DatasetWriter
+from policy.data.writer import DatasetWriter
 from policy.features import IMAGE_SIZE
-from policy.smolvla_offline import (
+from policy.smolvla.offline import (
     SIZES,
     build_random_pretrained,
     build_smolvlm_dir,

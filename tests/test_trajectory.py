@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from policy.trajectory import JointPath, PathTiming
+from policy.expert.trajectory import JointPath, PathTiming
 from scenes.tabletop import CONTROL_HZ
 
 A = np.zeros(6)

@@ -1,0 +1,141 @@
+"""`smolvla-playground demos`: the scripted expert writes a LeRobot v3 dataset of demonstrations.
+
+Each episode runs headless (sim time) through the same step-locked rollout as `eval`; every
+control tick records the sim state (`qpos`), the measured joints (`observation.state`) and the
+commanded targets (`action`), in SO-100 units. Only successful episodes are kept; their camera
+frames (`top`, `wrist`, 256x256) are rendered after the episode and encoded as video, with the
+instruction as each frame's task. `--randomize` draws scene options per episode
+(`scenes.randomize`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from app.errors import CliError, task_and_episodes
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "demos",
+        help="generate expert demonstrations as a LeRobot v3 dataset",
+        description=__doc__.splitlines()[0],
+    )
+    p.add_argument("--task", required=True, help="task name or spec, e.g. pick_place(green)")
+    p.add_argument("--episodes", type=int, required=True, help="successful episodes wanted")
+    p.add_argument("--seed", type=int, default=0, help="seed of the first episode (default 0)")
+    p.add_argument("--out", type=Path, required=True, help="dataset directory to create")
+    p.add_argument("--resume", action="store_true", help="append to an existing dataset")
+    p.add_argument("--randomize", action="store_true", help="domain randomisation per episode")
+    p.add_argument("--max-attempts", type=int, default=None, help="default 2 x episodes")
+    p.add_argument("--json", action="store_true", help="print a JSON summary as the last line")
+    p.set_defaults(func=run)
+
+
+def _check(args: argparse.Namespace) -> Any:
+    from policy.data.writer import DatasetNameError, validate_name
+
+    task = task_and_episodes(args.task, args.episodes)
+    try:
+        validate_name(args.out.name)
+    except DatasetNameError as e:
+        raise CliError(f"--out: {e}") from None
+    if args.out.exists() and not args.resume:
+        raise CliError(f"{args.out} already exists; pass --resume to append (never overwritten)")
+    if args.resume and args.out.exists() and not (args.out / "meta" / "info.json").is_file():
+        raise CliError(f"{args.out} exists but is not a LeRobot dataset; choose another --out")
+    return task
+
+
+class TickLog:
+    """`on_tick` hook: the sim state, measured joints and commanded targets of every tick."""
+
+    def __init__(self) -> None:
+        self.qpos: list[np.ndarray] = []  # (nq,) each
+        self.states: list[np.ndarray] = []  # (6,) SO-100 units
+        self.actions: list[np.ndarray] = []  # (6,) SO-100 units
+
+    def __call__(self, env: Any, action: np.ndarray | None, obs: Any) -> None:
+        self.qpos.append(env.data.qpos.copy())
+        self.states.append(env.joints())
+        self.actions.append(env.target() if action is None else np.asarray(action, float))
+
+
+def run(args: argparse.Namespace) -> int:
+    task = _check(args)
+    from app.runtime.rollout import run_episode
+    from policy.data.writer import DatasetWriter
+    from policy.expert.scripted import ScriptedExpert
+    from scenes.env import TabletopEnv
+    from scenes.randomize import random_options
+
+    out: Path = args.out
+    writer = DatasetWriter(out.parent, out.name)
+    attempts = args.max_attempts or 2 * args.episodes
+    kept, tried, failed_seeds = 0, 0, []
+    sim_s = render_s = encode_s = 0.0
+    t0 = time.perf_counter()
+    env = TabletopEnv()
+    expert = ScriptedExpert(env.model)
+    bar = tqdm(total=args.episodes, desc=f"demos {task.spec}", unit="ep", file=sys.stderr)
+    while kept < args.episodes and tried < attempts:
+        seed = args.seed + tried
+        tried += 1
+        if args.randomize:
+            env = TabletopEnv(random_options(np.random.default_rng(10_000 + seed)))
+            expert = ScriptedExpert(env.model)
+        record = TickLog()
+        instruction = task.instructions()[seed % len(task.instructions())]
+        t_sim = time.perf_counter()
+        result = run_episode(env, task, expert, seed=seed, instruction=instruction, on_tick=record)
+        sim_s += time.perf_counter() - t_sim
+        if not result.success:
+            failed_seeds.append(seed)
+            bar.set_postfix(kept=kept, failed=len(failed_seeds))
+            continue
+        timing = writer.write_episode_from_qpos(
+            np.array(record.qpos),
+            np.array(record.states, np.float32),
+            np.array(record.actions, np.float32),
+            instruction,
+            model=env.model,
+        )
+        render_s += timing.render_s
+        encode_s += timing.encode_s
+        kept += 1
+        bar.update(1)
+        bar.set_postfix(kept=kept, failed=len(failed_seeds))
+    bar.close()
+    wall = time.perf_counter() - t0
+    summary = {
+        "task": str(task.spec),
+        "dataset": str(out),
+        "episodes_kept": kept,
+        "episodes_tried": tried,
+        "failed_seeds": failed_seeds,
+        "dataset_episodes": writer.num_episodes,
+        "randomize": args.randomize,
+        "wall_s": round(wall, 2),
+        "sim_wall_s": round(sim_s, 2),
+        "render_s": round(render_s, 2),
+        "encode_s": round(encode_s, 2),
+        "episodes_per_min": round(60 * kept / wall, 2) if wall else None,
+    }
+    print(
+        f"kept {kept} of {tried} episodes ({len(failed_seeds)} failed and were dropped); "
+        f"{out} now holds {writer.num_episodes} episodes; {wall:.1f} s"
+    )
+    if args.json:
+        print(json.dumps(summary))
+    if kept < args.episodes:
+        print(f"error: only {kept} successful episodes in {tried} attempts", file=sys.stderr)
+        return 1
+    return 0

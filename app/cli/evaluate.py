@@ -1,0 +1,229 @@
+"""`smolvla-playground eval`: headless, deterministic evaluation of a policy on a task.
+
+Episodes run step-locked in sim time (`app.runtime.rollout.run_episode`), so the numbers depend on
+the seed and the settings only, never on the machine. Episode i uses seed `--seed + i`. Prints one
+row per episode and a summary; `--json` adds one JSON object as the last line of stdout. A
+progress bar goes to stderr. Times are sim seconds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from app.errors import CliError, task_and_episodes
+from app.runtime.policies import INFERENCE_HELP
+
+#: Frame rates `--video-fps` accepts: divisors of the 30 Hz control rate [1/s].
+VIDEO_FPS = (30, 15, 10, 6, 5, 3, 2, 1)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "eval",
+        help="evaluate a policy headless: success rate and time to success",
+        description=__doc__.splitlines()[0],
+    )
+    p.add_argument("--policy", default="scripted", help="policy to run (default: scripted)")
+    p.add_argument("--task", required=True, help="task name or spec, e.g. sort, stack(red,blue)")
+    p.add_argument("--episodes", type=int, default=10, help="number of episodes (default 10)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the first episode (default 0)")
+    p.add_argument("--instruction", help="text given to the policy instead of the task's own")
+    p.add_argument("--video", type=Path, metavar="DIR", help="write top-camera MP4s to DIR")
+    p.add_argument("--video-fps", type=int, default=30, choices=VIDEO_FPS, help="default 30")
+    p.add_argument("--json", action="store_true", help="print a JSON summary as the last line")
+    p.add_argument("--latency", type=float, default=0.0, help="compute latency [s] (default 0)")
+    p.add_argument(
+        "--threshold", type=float, default=0.7, help="request when queue/H <= G; 0 = sync"
+    )
+    p.add_argument("--aggregate", default="weighted_average", help="overlap aggregate function")
+    p.add_argument("--inference", default="fast", metavar="NAME", help=INFERENCE_HELP)
+    p.set_defaults(func=run)
+
+
+def _check_args(args: argparse.Namespace) -> Any:
+    """Validate everything before any episode runs; returns the task. Raises `CliError`."""
+    from policy.runtime.queue import UnknownAggregateError, get_aggregate
+
+    task = task_and_episodes(args.task, args.episodes)
+    if not 0.0 <= args.threshold <= 1.0:
+        raise CliError(f"--threshold G must be in [0, 1] (0 = synchronous), got {args.threshold}")
+    if not (args.latency >= 0.0 and math.isfinite(args.latency)):
+        raise CliError(f"--latency must be >= 0 seconds, got {args.latency}")
+    try:
+        get_aggregate(args.aggregate)
+    except UnknownAggregateError as e:
+        raise CliError(str(e)) from None
+    if args.instruction is not None and args.policy == "scripted":
+        from policy.expert.instructions import InstructionError, parse_instruction
+
+        try:
+            asked = parse_instruction(args.instruction)
+        except InstructionError as e:
+            raise CliError(f"cannot act on --instruction {args.instruction!r}: {e}") from None
+        if asked != task.spec:
+            raise CliError(
+                f"--instruction {args.instruction!r} asks for {asked}, but --task is {task.spec}"
+            )
+    if args.video is not None:
+        if args.video.exists() and not args.video.is_dir():
+            raise CliError(f"--video {args.video} exists and is not a directory")
+        for i in range(args.episodes):
+            f = _video_path(args.video, args.seed + i)
+            if f.exists():
+                raise CliError(f"{f} exists; choose another --video DIR (nothing is overwritten)")
+    return task
+
+
+def _video_path(directory: Path, seed: int) -> Path:
+    return directory / f"episode_seed{seed:04d}.mp4"
+
+
+def run(args: argparse.Namespace) -> int:
+    task = _check_args(args)
+    from tqdm import tqdm
+
+    from app.runtime.policies import load_policy
+    from app.runtime.rollout import EpisodeResult, run_episode
+    from scenes.env import TabletopEnv
+    from scenes.tabletop import CONTROL_HZ
+
+    env = TabletopEnv()
+    policy = load_policy(args.policy, env.model, inference=args.inference)
+    switch = getattr(policy, "fast", None)  # SmolVLA: wait for the fast path, so that every
+    if switch is not None:  # episode runs the same path and results do not depend on timing
+        print(f"warming up SmolVLA's {args.inference} path ...", file=sys.stderr, flush=True)
+        switch.wait(timeout=1800.0)
+        print(f"inference: {policy.speed_status()}", file=sys.stderr, flush=True)
+    if args.video is not None:
+        args.video.mkdir(parents=True, exist_ok=True)
+    stride = CONTROL_HZ // args.video_fps
+    results: list[EpisodeResult] = []
+    videos: list[str | None] = []
+    wall = 0.0
+    bar = tqdm(range(args.episodes), desc=f"eval {task.spec}", unit="ep", file=sys.stderr)
+    for i in bar:
+        seed = args.seed + i
+        recorder = _QposRecorder(stride)
+        t0 = time.perf_counter()
+        r = run_episode(
+            env,
+            task,
+            policy,
+            seed=seed,
+            instruction=args.instruction,
+            latency_s=args.latency,
+            threshold=args.threshold,
+            aggregate=args.aggregate,
+            on_tick=recorder if args.video is not None else None,
+        )
+        wall += time.perf_counter() - t0
+        results.append(r)
+        video = _write_video(args, env, seed, recorder.frames) if args.video else None
+        videos.append(video)
+        bar.set_postfix(success=f"{sum(x.success for x in results)}/{len(results)}")
+    bar.close()
+    summary = _summary(args, task, results, videos)
+    _print_table(summary)
+    sim = sum(r.time_s for r in results)
+    print(f"sim {sim:.1f} s in {wall:.1f} s wall: {sim / max(wall, 1e-9):.0f}x real time"
+          + (" (rollouts only; video rendering excluded)" if args.video else ""),
+          file=sys.stderr)  # fmt: skip
+    if args.json:
+        print(json.dumps(summary, allow_nan=False))
+    return 0
+
+
+class _QposRecorder:
+    """`on_tick` hook keeping the full `qpos` (nq,) of every `stride`-th control tick."""
+
+    def __init__(self, stride: int) -> None:
+        self.stride = stride
+        self.frames: list[np.ndarray] = []
+
+    def __call__(self, env: Any, _action: object, _obs: object) -> None:
+        if env.tick % self.stride == 0:
+            self.frames.append(env.data.qpos.copy())
+
+
+def _write_video(args: argparse.Namespace, env: Any, seed: int, frames: list) -> str:
+    from app.runtime.video import write_mp4
+    from scenes.render import RenderUnavailableError
+
+    path = _video_path(args.video, seed)
+    try:
+        write_mp4(path, env.model, frames, camera="top", fps=args.video_fps)
+    except RenderUnavailableError as e:
+        raise CliError(f"--video needs offscreen rendering: {e}") from None
+    return str(path)
+
+
+def _finite(x: float) -> float | None:
+    """JSON has no NaN: an undefined mean is null."""
+    return None if math.isnan(x) else float(x)
+
+
+def _summary(args: argparse.Namespace, task: Any, results: list, videos: list) -> dict[str, Any]:
+    ok = [r.time_s for r in results if r.success]
+    lat = [r.mean_latency_s for r in results if not math.isnan(r.mean_latency_s)]
+    return {
+        "task": str(task.spec),
+        "policy": args.policy,
+        "instruction": args.instruction or task.default_instruction,
+        "episodes": len(results),
+        "seed": args.seed,
+        "latency_s": args.latency,
+        "threshold": args.threshold,
+        "aggregate": args.aggregate,
+        "successes": len(ok),
+        "success_rate": len(ok) / len(results),
+        "mean_time_to_success_s": _finite(float(np.mean(ok))) if ok else None,
+        "idle_ticks": int(sum(r.idle_ticks for r in results)),
+        "mean_latency_s": _finite(float(np.mean(lat))) if lat else None,
+        "per_episode": [
+            {
+                "seed": r.seed,
+                "success": r.success,
+                "time_s": r.time_s,
+                "ticks": r.ticks,
+                "actions": r.actions,
+                "idle_ticks": r.idle_ticks,
+                "waiting_ticks": r.waiting_ticks,
+                "chunks": r.chunks,
+                "mean_latency_s": _finite(r.mean_latency_s),
+                "errors": r.errors,
+                "video": v,
+            }
+            for r, v in zip(results, videos, strict=True)
+        ],
+    }
+
+
+def _print_table(s: dict[str, Any]) -> None:
+    mode = "sync" if s["threshold"] == 0 else f"async g={s['threshold']:g}"
+    print(f"{s['task']} | policy {s['policy']} | {s['instruction']!r} | "
+          f"latency {s['latency_s']:g} s, {mode}, {s['aggregate']}")  # fmt: skip
+    print(f"{'seed':>6} {'success':>7} {'time [s]':>8} {'actions':>7} {'idle':>5} "
+          f"{'chunks':>6} {'errors':>6}")  # fmt: skip
+    for e in s["per_episode"]:
+        ok = "yes" if e["success"] else "no"
+        print(
+            f"{e['seed']:6d} {ok:>7} {e['time_s']:8.2f} {e['actions']:7d} "
+            f"{e['idle_ticks']:5d} {e['chunks']:6d} {e['errors']:6d}"
+        )
+    mean = s["mean_time_to_success_s"]
+    shown = "-" if mean is None else f"{mean:.2f} s"
+    print(
+        f"success {s['successes']}/{s['episodes']} ({s['success_rate']:.0%}); "
+        f"mean time to success {shown}; idle ticks {s['idle_ticks']}"
+    )
+
+
+__all__ = ["register", "run"]

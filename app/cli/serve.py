@@ -1,0 +1,118 @@
+"""`smolvla-playground serve`: start the playground and print the URL actually served."""
+
+from __future__ import annotations
+
+import argparse
+import errno
+import logging
+import socket
+import sys
+import time
+from pathlib import Path
+
+from app.classroom.gate import resolve_passcode
+from app.errors import CliError
+from app.runtime.policies import INFERENCE_HELP
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("serve", help="start the browser playground (default: 127.0.0.1:8080)")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8080, help="port (default 8080)")
+    p.add_argument("--data-dir", type=Path, default=Path("data"), help="datasets, checkpoints")
+    p.add_argument("--seed", type=int, default=0, help="seed of the first scene")
+    p.add_argument(
+        "--policy", default="scripted", help="scripted (default) | tiny | checkpoint PATH | Hub id"
+    )
+    p.add_argument(
+        "--policy-server", metavar="HOST:PORT", help="run --policy on lerobot's policy server"
+    )
+    p.add_argument(
+        "--trust-policy-server",
+        action="store_true",
+        help="allow a non-loopback policy server (its pickles can run code here)",
+    )
+    p.add_argument("--inference", default="fast", metavar="NAME", help=INFERENCE_HELP)
+    p.add_argument(
+        "--teacher-passcode",
+        metavar="CODE",
+        help="unlocks the teacher role and turns on roles (also: env SMOLVLA_TEACHER_PASSCODE); "
+        "generated and printed when serving beyond loopback without one",
+    )
+    p.add_argument(
+        "--idle-timeout",
+        type=float,
+        default=120.0,
+        metavar="SECONDS",
+        help="free the driver's seat after this long without driving (default 120)",
+    )
+    p.set_defaults(func=run)
+
+
+def _check_bindable(host: str, port: int) -> None:
+    """Fail clearly if `host` cannot be bound at all; a busy port is handled by viser."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        try:
+            s.bind((host, 0))
+        except OSError as e:
+            raise CliError(f"cannot bind to {host}: {e.strerror}") from e
+    if not 0 <= port <= 65535:
+        raise CliError(f"--port must be 0..65535, got {port}")
+
+
+def _port_busy(host: str, port: int) -> bool:
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        try:
+            s.bind((host, port))
+        except OSError as e:
+            return e.errno == errno.EADDRINUSE
+    return False
+
+
+def run(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+    _check_bindable(args.host, args.port)
+    busy = args.port != 0 and _port_busy(args.host, args.port)
+    passcode, generated = resolve_passcode(args.host, args.teacher_passcode)
+    if passcode is not None and len(passcode) < 4:
+        raise CliError(
+            "the teacher passcode (--teacher-passcode or SMOLVLA_TEACHER_PASSCODE) needs at "
+            "least 4 characters"
+        )
+    if not args.idle_timeout > 0:
+        raise CliError(f"--idle-timeout must be > 0 seconds, got {args.idle_timeout}")
+    from app.ui.playground import Playground, ServeConfig  # heavy imports after arg checks
+
+    app = Playground(
+        ServeConfig(
+            host=args.host,
+            port=args.port,
+            data_dir=args.data_dir,
+            seed=args.seed,
+            policy=args.policy,
+            policy_server=args.policy_server,
+            trust_policy_server=args.trust_policy_server,
+            inference=args.inference,
+            teacher_passcode=passcode,
+            idle_timeout_s=args.idle_timeout,
+        )
+    )
+    if busy and app.port != args.port:
+        print(f"port {args.port} is busy; serving on port {app.port} instead", flush=True)
+    app.start()
+    print(f"SmolVLA Playground at {app.url}  (Ctrl-C to stop)", flush=True)
+    if generated:
+        print(f"Teacher passcode: {passcode}  (serving beyond loopback needs one)", flush=True)
+    elif passcode is not None:
+        print("Roles are on: browsers watch until they request control.", flush=True)
+    try:
+        while app.sim.is_alive():
+            time.sleep(0.5)
+        print("the simulation thread stopped; see the log above", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        return 0
+    finally:
+        app.stop()

@@ -1,0 +1,122 @@
+"""Headless, step-locked episodes: a policy drives the tabletop through the `AsyncController`.
+
+Compute latency is emulated in sim time (`InlineWorker`): a chunk requested at tick t becomes
+available at tick t + ceil(latency_s * fps) while the arm keeps executing (or holds), so the
+result of an episode depends on its seed and settings only, never on the wall clock.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from app.runtime.observe import SnapshotCameras, observation
+from policy.runtime.controller import AsyncConfig, AsyncController
+from policy.runtime.workers import InlineWorker
+from policy.types import Observation, Policy
+from scenes.env import TabletopEnv
+from scenes.tabletop import CONTROL_HZ
+
+#: Called every tick before the env steps: (env, target (6,) or None = hold, observation).
+OnTick = Callable[[TabletopEnv, np.ndarray | None, Observation | None], None]
+
+
+class Task(Protocol):
+    """What `run_episode` needs of a task (see `scenes.tasks`)."""
+
+    time_limit_s: float  # [s] of sim time
+    default_instruction: str
+
+    def initialize_episode(self, env: TabletopEnv, rng: np.random.Generator) -> None: ...
+
+    def success(self, env: TabletopEnv) -> bool: ...
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    """One episode's outcome; ticks are control ticks (1 / CONTROL_HZ s each)."""
+
+    seed: int
+    success: bool
+    time_s: float  # [s] sim time when it ended (success or the time limit)
+    ticks: int
+    actions: int  # ticks that executed a policy action
+    idle_ticks: int  # held with an empty queue after the first chunk arrived
+    waiting_ticks: int  # every held tick while running, the first chunk's wait included
+    chunks: int  # chunks merged
+    mean_latency_s: float  # [s] sim-time latency of the chunks (nan if none arrived)
+    errors: int  # policy errors (each stops the run: the arm holds until the time limit)
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.idle_ticks <= self.waiting_ticks <= self.ticks:
+            raise ValueError(f"inconsistent tick counts in {self}")
+
+
+def run_episode(
+    env: TabletopEnv,
+    task: Task,
+    policy: Policy,
+    *,
+    seed: int,
+    instruction: str | None = None,
+    latency_s: float = 0.0,
+    threshold: float = 0.7,
+    aggregate: str = "weighted_average",
+    on_tick: OnTick | None = None,
+) -> EpisodeResult:
+    """Reset `env` and `task` from `seed`, run `policy` on `instruction` (default: the task's)
+    until success or `task.time_limit_s`, with `latency_s` [s] of step-locked compute latency.
+
+    `on_tick` (e.g. a recorder) is called every tick with the observation of that tick
+    (built every tick only when `on_tick` is given; otherwise only when a chunk is requested).
+    """
+    config = AsyncConfig(threshold=threshold, aggregate=aggregate)
+    env.reset(seed)
+    task.initialize_episode(env, np.random.default_rng(seed))
+    policy.reset()
+    text = instruction if instruction is not None else task.default_instruction
+    cameras = SnapshotCameras(env.model, policy.cameras)  # renders only if cameras are named
+    controller = AsyncController(
+        InlineWorker(policy, latency_s, CONTROL_HZ), policy.chunk_size, config
+    )
+    controller.start(text)
+    max_ticks = math.ceil(task.time_limit_s * CONTROL_HZ - 1e-9)
+    latest: dict[int, Observation] = {}  # tick -> its observation, built at most once
+
+    def observe(text: str) -> Observation:
+        if env.tick not in latest:
+            latest.clear()
+            snap = env.snapshot()
+            latest[env.tick] = cameras(observation(snap, text), snap)
+        return latest[env.tick]
+
+    success = False
+    try:
+        while env.tick < max_ticks:
+            obs = observe(text) if on_tick is not None else None
+            action = controller.step(env.tick, observe)
+            if on_tick is not None:
+                on_tick(env, action, obs)
+            env.step(action)
+            if task.success(env):
+                success = True
+                break
+    finally:
+        cameras.close()
+    s = controller.status()
+    return EpisodeResult(
+        seed=seed,
+        success=success,
+        time_s=env.time,
+        ticks=env.tick,
+        actions=s.actions_executed,
+        idle_ticks=s.idle_ticks,
+        waiting_ticks=s.waiting_ticks,
+        chunks=s.chunks_received,
+        mean_latency_s=s.latency_mean_s,
+        errors=s.errors,
+    )

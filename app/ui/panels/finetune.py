@@ -1,0 +1,281 @@
+"""The finetune panel: pick datasets and a base, train in the background, watch progress,
+then hot-swap the new checkpoint into the running app and see a quick success rate.
+
+Self-contained: `FinetunePanel(server, runtime, data_dir, notify, policies_changed_cb)`.
+Training is a `policy.train.job.FinetuneJob` (a `lerobot-train` subprocess), polled at 2 Hz on
+a daemon thread; loading a policy and the quick evaluation run on their own threads, so no
+GUI callback blocks. The browser only sends dropdown choices and checkbox states, never a
+path: labels map to server-side paths in `app.runtime.catalog`. Errors go to `notify(level,
+text)` and to the log.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import TYPE_CHECKING, Final
+
+import numpy as np
+import viser
+import viser.uplot
+
+from app.classroom.gate import Gate
+from app.classroom.roles import Right
+from app.runtime.catalog import RUNS_DIR, find_checkpoints, policy_choices, quick_eval
+from app.runtime.policy_runtime import PolicyRuntime
+
+if TYPE_CHECKING:
+    from policy.train.job import FinetuneJob, FinetuneProgress
+
+log = logging.getLogger(__name__)
+
+TINY: Final = "tiny (offline, from scratch)"
+HUB_BASE: Final = "lerobot/smolvla_base"
+POLL_S: Final = 0.5  # [s] between progress refreshes
+
+
+def hub_online() -> bool:
+    """True unless HF_HUB_OFFLINE is set (no network probe: the classroom is offline)."""
+    return os.environ.get("HF_HUB_OFFLINE", "0").lower() in ("0", "", "false")
+
+
+class FinetunePanel:
+    """GUI for finetuning and choosing policies; see the module docstring."""
+
+    def __init__(
+        self,
+        server: viser.ViserServer,
+        runtime: PolicyRuntime,
+        data_dir: str | Path,
+        notify: Callable[[str, str], None],
+        policies_changed_cb: Callable[[], None] | None = None,
+        gate: Gate | None = None,
+    ) -> None:
+        """`notify(level, text)` with level info | warning | error; `policies_changed_cb()` is
+        called (from a worker thread) when a new checkpoint joins the policy list."""
+        self.server, self.runtime, self.data_dir = server, runtime, Path(data_dir)
+        self.gate = gate or Gate.open(server)  # finetunes and policy swaps: teacher only
+        self._notify, self._changed = notify, policies_changed_cb or (lambda: None)
+        self.job: FinetuneJob | None = None
+        self._task_text = ""  # the instruction of the last finetune's first dataset
+        self._ds_boxes: dict[str, viser.GuiCheckboxHandle] = {}
+        self._ds_tasks: dict[str, tuple[str, ...]] = {}
+        self._bases: dict[str, str] = {}
+        self._policies: dict[str, str] = {}
+        self._busy = threading.Lock()  # one load / eval at a time
+        self._build()
+        self.refresh()
+
+    # ---- GUI ----------------------------------------------------------------------------
+    def _build(self) -> None:
+        gui = self.server.gui
+        with gui.add_folder("Finetune"):
+            self._ds_folder = gui.add_folder("Datasets")
+            self.base = gui.add_dropdown("Base", (TINY,))
+            self.steps = gui.add_number("Steps", 200, min=1, max=100_000, step=1)
+            self.batch = gui.add_number("Batch size", 8, min=1, max=256, step=1)
+            self.start_button = gui.add_button("Start finetune", color="green")
+            self.cancel_button = gui.add_button("Cancel", color="red", disabled=True)
+            self.refresh_button = gui.add_button("Refresh lists")
+            self.bar = gui.add_progress_bar(0.0)
+            self.status = gui.add_markdown("No finetune yet.")
+            self.plot = gui.add_uplot(
+                data=(np.zeros(1), np.zeros(1)),
+                series=(
+                    viser.uplot.Series(label="step"),
+                    viser.uplot.Series(label="loss", stroke="#e8641a", width=2),
+                ),
+                scales={"x": viser.uplot.Scale(time=False, auto=True)},
+                title="training loss",
+                aspect=2.0,
+            )
+            with gui.add_folder("Log", expand_by_default=False):
+                self.log_tail = gui.add_markdown("")
+        with gui.add_folder("Policy"):
+            self.policy = gui.add_dropdown("Policy", ("scripted (expert)",))
+            self.use_button = gui.add_button("Use this policy")
+            self.eval_episodes = gui.add_number("Eval episodes", 5, min=1, max=100, step=1)
+            self.eval_button = gui.add_button("Quick evaluation")
+            self.eval_result = gui.add_markdown("")
+        teach, on = Right.TEACH, self.gate.on
+        for handle in (self.base, self.steps, self.batch, self.policy, self.eval_episodes):
+            self.gate.value(handle, teach, lambda _: None)
+        self.start_button.on_click(on(teach, lambda _: self._start()))
+        self.cancel_button.on_click(on(teach, lambda _: self._cancel()))
+        self.refresh_button.on_click(lambda _: self.refresh())
+        self.use_button.on_click(
+            on(teach, lambda _: self._background(self._use, self.policy.value))
+        )
+        self.eval_button.on_click(
+            on(teach, lambda _: self._background(self._eval, self.policy.value))
+        )
+
+    def refresh(self, select: str | None = None) -> None:
+        """Re-read the datasets, bases and policies under the data dir."""
+        from policy.data.store import list_datasets
+
+        ticked = {name: box.value for name, box in self._ds_boxes.items()}
+        for box in self._ds_boxes.values():
+            box.remove()
+        self._ds_boxes.clear()
+        datasets = [d for d in list_datasets(self.data_dir) if d.episodes > 0]
+        with self._ds_folder:
+            for d in datasets:
+                label = f"{d.name} ({d.episodes} ep)"
+                value = ticked.get(d.name, len(datasets) == 1)
+                box = self.server.gui.add_checkbox(label, value)
+                self.gate.value(box, Right.TEACH, lambda _: None)
+                self._ds_boxes[d.name] = box
+                self._ds_tasks[d.name] = d.tasks
+        runs = {f"checkpoint: {k}": str(v) for k, v in find_checkpoints(self.data_dir).items()}
+        self._bases = {TINY: "tiny", **runs, **({HUB_BASE: HUB_BASE} if hub_online() else {})}
+        self.base.options = tuple(self._bases)
+        self._policies = policy_choices(self.data_dir)
+        current = self.policy.value
+        self.policy.options = tuple(self._policies)
+        if select in self._policies:
+            self.policy.value = select
+        elif current in self._policies:
+            self.policy.value = current
+
+    # ---- finetune -----------------------------------------------------------------------
+    def _selected(self) -> list[str]:
+        return [name for name, box in self._ds_boxes.items() if box.value]
+
+    def _start(self) -> None:
+        from policy.train.job import FinetuneJob, FinetuneRequest
+
+        names = self._selected()
+        if not names:
+            self._notify("warning", "Tick at least one dataset with episodes to finetune on.")
+            return
+        base = self._bases.get(self.base.value)
+        if base is None:
+            self._notify("error", f"unknown base {self.base.value!r}; press Refresh lists")
+            return
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        out = self.data_dir / RUNS_DIR / f"{stamp}-{'-'.join(names)[:40]}"
+        try:
+            request = FinetuneRequest(
+                datasets=tuple(self.data_dir / n for n in names),
+                policy=base,
+                steps=int(self.steps.value),
+                batch_size=int(self.batch.value),
+                out_dir=out,
+            )
+            job = FinetuneJob(request)
+            job.start()
+        except Exception as e:  # mismatch, no episodes, busy: shown, not swallowed
+            log.warning("finetune refused: %s", e)
+            self._notify("error", f"Finetune not started: {e}")
+            return
+        self.job, self._task_text = job, self._ds_tasks.get(names[0], ("",))[0]
+        self.start_button.disabled, self.cancel_button.disabled = True, False
+        self._notify("info", f"Finetune started: {len(names)} dataset(s), {request.steps} steps")
+        threading.Thread(
+            target=self._watch, args=(job,), name="finetune-watch", daemon=True
+        ).start()
+
+    def _cancel(self) -> None:
+        if self.job is not None:
+            self.cancel_button.disabled = True
+            job = self.job
+            threading.Thread(target=job.cancel, name="finetune-cancel", daemon=True).start()
+
+    def _watch(self, job: FinetuneJob) -> None:
+        while True:
+            p = job.progress()
+            self._show(p)
+            if p.finished:
+                break
+            time.sleep(POLL_S)
+        self.start_button.disabled, self.cancel_button.disabled = False, True
+        if p.state == "done":
+            label = f"checkpoint: {job.request.out_dir.relative_to(self.data_dir)}"
+            self.refresh(select=label)
+            self._changed()
+            self._notify("info", f"Finetune done: {label}; running a quick evaluation")
+            self._background(self._eval, label)
+        elif p.state == "cancelled":
+            kept = p.checkpoint or "none saved yet"
+            self._notify("warning", f"Finetune cancelled at step {p.step}; kept: {kept}")
+            self.refresh()
+        else:
+            self._notify("error", f"Finetune failed: {p.error}")
+
+    def _show(self, p: FinetuneProgress) -> None:
+        self.bar.value = 100.0 * p.step / max(1, p.total)
+        eta = f", ETA {p.eta_s:.0f} s" if p.eta_s is not None else ""
+        loss = f", loss {p.loss[-1][1]:.4f}" if p.loss else ""
+        self.status.content = (
+            f"**{p.state}**: step {p.step} / {p.total}{loss}{eta} ({p.elapsed_s:.0f} s)"
+        )
+        if p.loss:
+            steps, losses = zip(*p.loss, strict=True)
+            self.plot.data = (np.asarray(steps, float), np.asarray(losses, float))
+        tail = "\n".join(line[-160:] for line in p.log_tail[-12:])
+        self.log_tail.content = f"```\n{tail}\n```"
+
+    # ---- policies -----------------------------------------------------------------------
+    def _background(self, fn: Callable[[str], None], label: str) -> None:
+        def run() -> None:
+            if not self._busy.acquire(blocking=False):
+                self._notify("warning", "Busy loading or evaluating a policy; try again soon.")
+                return
+            try:
+                fn(label)
+            except Exception as e:  # reported to the UI and the log
+                log.exception("policy action failed")
+                self._notify("error", f"{type(e).__name__}: {e}")
+            finally:
+                self._busy.release()
+
+        threading.Thread(target=run, name="finetune-panel", daemon=True).start()
+
+    def _spec(self, label: str) -> str:
+        spec = self._policies.get(label)
+        if spec is None:
+            raise ValueError(f"unknown policy {label!r}; choose one of {list(self._policies)}")
+        return spec
+
+    def _use(self, label: str) -> None:
+        from policy.smolvla.backend import load_policy_spec
+
+        policy = load_policy_spec(self._spec(label), self.runtime.model)
+        self.runtime.swap_policy(policy)
+        self._notify("info", f"Now running {label}")
+
+    def _eval(self, label: str) -> None:
+        spec = self._spec(label)
+        text = self._task_text or self._default_instruction()
+        n = int(self.eval_episodes.value)
+        self.eval_result.content = f"evaluating {label} on '{text}' ({n} episodes)..."
+
+        def step(i: int, ok: bool) -> None:
+            self.eval_result.content = (
+                f"evaluating {label}: episode {i + 1}/{n} {'✓' if ok else '✗'}"
+            )
+
+        try:
+            r = quick_eval(spec, text, n, on_episode=step)
+        except Exception as e:
+            self.eval_result.content = f"evaluation of {label} failed: {e}"
+            raise
+        self.eval_result.content = (
+            f"**{label}** on `{r.task}`: {r.successes}/{r.episodes} successes "
+            f"({100 * r.success_rate:.0f} %)"
+        )
+        self._notify("info", f"{label}: success {r.successes}/{r.episodes} on {r.task}")
+
+    def _default_instruction(self) -> str:
+        for tasks in self._ds_tasks.values():
+            if tasks:
+                return tasks[0]
+        raise ValueError("no dataset task to evaluate on; record demos first")
+
+
+__all__ = ["FinetunePanel", "hub_online"]

@@ -1,0 +1,472 @@
+"""`ScriptedExpert`: a privileged pick-and-place policy planned with IK, replanned every chunk.
+
+It reads the measured joints (`Observation.state`, SO-100 units), the cube poses
+(`Observation.cubes`) and the instruction (`Observation.task`, parsed by
+`policy.expert.instructions`). Each `infer` infers the phase from the state alone (is the cube in
+the gripper, half grasped or half released? is it already placed?), plans a few IK waypoints
+(above the cube, grasp, lift, above the goal, release, retreat), times them with
+`policy.expert.trajectory.JointPath` and returns the first `chunk_size` ticks.
+
+Nothing of the plan is kept between calls, so a cube moved mid-task is simply re-planned for.
+Plans are built to be *consistent* under replanning, which asynchronous inference does every
+few ticks: constant-speed joint lines without an ease-in (a replan from a later point of the
+same move continues it at the same speed), decelerations that depend on the distance left, a
+jaw that closes or opens from its measured value (a half-done grasp or release is resumed,
+never undone), and holds that state-based phase tests make unnecessary once their purpose
+(the jaw stalled on the cube, the cube let go) is visible in the state. Later picks are
+planned with the cubes where they will be by then (a cube in the hand at its goal).
+Under latency a replan still starts out of step with the actions executing meanwhile (planned
+from an older state, whose holds and decelerations turned out differently), so `infer_after`
+keeps those committed actions and continues the new plan from where they end.
+Lengths [m], angles [rad] unless named `_deg`, time in control ticks.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Final
+
+import mujoco
+import numpy as np
+
+from policy.expert.instructions import parse_instruction
+from policy.expert.trajectory import JointPath, PathTiming
+from policy.types import ActionChunk, Observation
+from scenes.ik import ArmIK, fingers_down_quat
+from scenes.so100 import sim_to_so100, so100_to_sim
+from scenes.tabletop import (
+    BIN_INNER_HALF,
+    BIN_POS,
+    BIN_WALL_HEIGHT,
+    CONTROL_HZ,
+    CUBE_HALF,
+    ZONE_POS,
+)
+from scenes.tasks import PickPlace, Sort, Stack, Task
+
+GRIP_OPEN: Final = 32.0  # SO-100 gripper value while approaching (about 4.5 cm between the jaws)
+#: How far the open moving jaw reaches from the cube centre along the closing axis [m].
+MOVING_JAW_REACH: Final = 0.035
+GRIP_CLOSED: Final = 0.0  # commanded when grasping; the jaw stalls on the cube
+GRIP_STALL: Final = 18.3  # measured gripper value with the jaw stalled on a 2.5 cm cube
+#: Measured below this (and above `GRIP_SHUT`) the jaw has closed on the cube; between this and
+#: `GRIP_EMPTY_OPEN` it is half closed or half open.
+GRIP_HELD: Final = 21.5
+#: How fast the jaw servo moves after a step of its target (measured: 32 -> 18 in 3 ticks).
+JAW_UNITS_PER_TICK: Final = 6.0
+GRIP_EMPTY_OPEN: Final = 30.0  # measured above this, the jaws hold nothing
+GRIP_SHUT: Final = 5.0  # measured below this, the jaws closed on nothing
+ZONE_INWARD: Final = 0.015  # [m] release point offset from a zone centre towards the base
+#: Cube centre in the TCP frame when grasped [m]: 2 mm off the fixed jaw's pad, pad height.
+GRASP_IN_TCP: Final = np.array([-0.0065, -0.0050, 0.0])  # (3,)
+RELEASE_TOL: Final = 0.015  # [m] a cube this close to its goal, in a half-open hand, is let go
+
+
+@dataclass(frozen=True)
+class ExpertConfig:
+    """Motion parameters of the scripted expert."""
+
+    approach_height: float = 0.06  # [m] above the cube centre before descending
+    carry_height: float = 0.085  # [m] TCP height while carrying
+    timing: PathTiming = PathTiming()  # joint and jaw speeds [rad/s]
+    close_hold_ticks: int = 4  # ticks held after the jaw should have stalled on the cube
+    open_hold_ticks: int = 1  # ticks held after the jaw should be open, for the cube to drop
+    settle_ticks: int = 3  # ticks held at the release point before opening
+    retreat_height: float = 0.05  # [m] TCP lift after a release
+    pos_tol: float = 0.004  # [m] accept an IK solution this close
+    near_tol: float = 0.006  # [m] "already there"
+    lift_clear_tol: float = 0.02  # [m] xy this far off the cube and low: lift before moving
+    #: [rad] (6 joints) a plan passing this close to the last queued action continues it.
+    continue_tol: float = 0.1
+    #: [ticks] how far out of step with the queue a continuing plan may be found.
+    continue_shift_ticks: int = 15
+
+    def __post_init__(self) -> None:
+        if not 0 < self.approach_height < 0.2 or self.carry_height <= 0:
+            raise ValueError(f"bad expert config {self}")
+        if min(self.close_hold_ticks, self.open_hold_ticks) < 0:
+            raise ValueError(f"hold ticks must be >= 0, got {self}")
+
+
+class ScriptedExpert:
+    """Pick-and-place by IK waypoints, replanned from the observed state every chunk."""
+
+    name = "scripted"
+    chunk_size = 50
+    cameras: tuple[str, ...] = ()
+    needs_cubes = True
+
+    def __init__(self, model: mujoco.MjModel, config: ExpertConfig = ExpertConfig()) -> None:
+        self.config = config
+        self.ik = ArmIK(model)  # its own MjData, never the env's
+        self._horizon = self.chunk_size  # [ticks] how far the plan of the current call reaches
+
+    def reset(self) -> None:
+        """Nothing to forget: the expert keeps no plan between chunks."""
+
+    # ---- the policy interface ------------------------------------------------------------
+    def infer(self, obs: Observation) -> ActionChunk:
+        """A chunk of `chunk_size` absolute targets (SO-100 units) from `obs.timestep` on;
+        `done` once the task is solved and the arm has backed off. Raises
+        `InstructionError` for an instruction it cannot act on."""
+        t0 = time.perf_counter()
+        path, done = self._plan_obs(obs, self.chunk_size)
+        actions = sim_to_so100(path.ticks(self.chunk_size))  # (H, 6)
+        return self._chunk(obs, actions, done, t0)
+
+    def infer_after(self, obs: Observation, queued: np.ndarray) -> ActionChunk:
+        """Like `infer`, but continuing `queued` (n, 6) SO-100 units: the actions the robot
+        executes from `obs.timestep` on while this chunk is computed (`ContinuingPolicy`).
+
+        The plan from `obs` is the freshest, but its timeline starts at the observation, and
+        the arm will by then have executed the queue, planned from an older observation
+        whose timing differed (a hold it turned out not to need, a deceleration a later
+        replan skips). Merged by timestep, the two would be spliced out of phase, e.g. the jaw
+        closing above the cube. So the chunk keeps the queued actions and continues the plan
+        from its point nearest the last of them, within `continue_shift_ticks` of the plan's
+        own timing; when none is near (the world changed: a cube moved, a grasp failed), the
+        plan replaces the queue.
+        """
+        t0 = time.perf_counter()
+        cfg = self.config
+        h, n = self.chunk_size, len(queued)
+        if not 0 < n < h:
+            return self.infer(obs)
+        path, done = self._plan_obs(obs, n + h)
+        rows = path.ticks(n + 2 * h)  # (n + 2H, 6) [rad]
+        last = so100_to_sim(np.asarray(queued[-1], dtype=np.float64))  # (6,) [rad]
+        lo, hi = max(0, n - 1 - cfg.continue_shift_ticks), n + cfg.continue_shift_ticks
+        dist = np.full(n + h, np.inf)  # (n + H,) [rad]
+        dist[lo:hi] = np.linalg.norm(rows[lo:hi] - last, axis=1)
+        # Of equally near points (a hold) the one nearest the plan's own timing: a plan that
+        # agrees with the queue is not shifted, and repeated requests never stretch a hold.
+        ties = np.flatnonzero(dist <= dist.min() + 1e-6)
+        j = int(ties[np.argmin(np.abs(ties - (n - 1)))])
+        if dist[j] > cfg.continue_tol:
+            return self._chunk(obs, sim_to_so100(rows[:h]), done, t0)
+        actions = np.concatenate([queued, sim_to_so100(rows[j + 1 : j + 1 + h - n])])  # (H, 6)
+        return self._chunk(obs, actions, done, t0)
+
+    def _chunk(self, obs: Observation, actions: np.ndarray, done: bool, t0: float) -> ActionChunk:
+        return ActionChunk(
+            start_timestep=obs.timestep,
+            actions=actions,
+            instruction=obs.task,
+            timings={"plan": time.perf_counter() - t0},
+            done=done,
+        )
+
+    def _plan_obs(self, obs: Observation, horizon: int) -> tuple[JointPath, bool]:
+        """The plan from `obs`, at least `horizon` ticks long (or to the end of the task)."""
+        task = parse_instruction(obs.task).build()
+        self._horizon = horizon
+        return self._plan(task, so100_to_sim(obs.state), obs.cubes)
+
+    # ---- planning: which phase the state is in -----------------------------------------------
+    def _plan(
+        self, task: Task, q: np.ndarray, cubes: dict[str, np.ndarray]
+    ) -> tuple[JointPath, bool]:
+        cfg = self.config
+        path = JointPath(q, cfg.timing)
+        tcp, R = self.ik.forward(q)
+        grip = float(sim_to_so100(q)[5])
+        color = next((c for c in task.colors if not task.placed(c, cubes)), None)
+        if color is None:  # done: open, back off upwards, hold
+            self._back_off(path, tcp)
+            return path, tcp[2] >= cfg.carry_height - 0.01
+        cube = cubes[color]
+        in_hand = self._in_hand(tcp, R, cube[:3]) and GRIP_SHUT < grip < GRIP_EMPTY_OPEN
+        goal, goal_yaw = self._goal(task, color, cubes)
+        pending = [c for c in task.colors if c != color and not task.placed(c, cubes)]
+        retreat = not pending  # else the next pick lifts straight up out of the release
+        if in_hand and grip >= GRIP_HELD and np.linalg.norm(cube[:3] - goal) < RELEASE_TOL:
+            self._release(path, tcp, retreat)  # half open at the goal: keep opening
+        elif in_hand and grip < GRIP_HELD:
+            self._place(path, goal, goal_yaw, cube, tcp, R, retreat)
+        elif isinstance(task, PickPlace) and _in_bin(cube[:2]):
+            self._back_off(path, tcp)  # let go above the bin: wait while it drops in
+            return path, False
+        else:
+            self._pick_and_place(path, task, color, cubes, retreat)
+        # Plan on through the cubes still to do, so that the chunk (and a chunk computed
+        # while this one executes) never runs out into a hold that a replan would not repeat.
+        # Each later pick sees the cubes where they will be by then (the ones before it at
+        # their goals), not where they are now: the grasp yaw avoids its neighbours, and a
+        # cube still in the hand must not count as one, or a replan after its release would
+        # choose another yaw and disagree with the chunk already queued.
+        future = {**cubes, color: np.r_[goal, cube[3:]]}  # colour -> (7,)
+        for i, c in enumerate(pending):
+            self._pick_and_place(path, task, c, future, retreat=i == len(pending) - 1)
+            future[c] = np.r_[self._goal(task, c, future)[0], future[c][3:]]
+        if not self._covers_chunk(path):
+            tcp, _ = self.ik.forward(path.q)
+            self._back_off(path, tcp)
+        return path, False
+
+    def _covers_chunk(self, path: JointPath) -> bool:
+        """The path is longer than the horizon (a chunk, or a chunk past the queued actions):
+        planning further would not change the chunk."""
+        return path.duration_s * CONTROL_HZ > self._horizon
+
+    def _pick_and_place(
+        self,
+        path: JointPath,
+        task: Task,
+        color: str,
+        cubes: dict[str, np.ndarray],
+        retreat: bool,
+    ) -> None:
+        """Pick cube `color` from where the path ends, then place it, predicting the grasp
+        (`retreat`: rise after the release); stops early once the path covers a chunk."""
+        if self._covers_chunk(path):
+            return
+        cube = cubes[color]
+        tcp, _ = self.ik.forward(path.q)
+        others = tuple(p[:3] for c, p in cubes.items() if c != color)
+        self._pick(path, cube, tcp, others)
+        if self._covers_chunk(path):
+            return
+        tcp, R = self.ik.forward(path.q)
+        in_hand = np.r_[tcp + R @ GRASP_IN_TCP, cube[3:]]  # (7,) where the grasp holds it
+        goal, goal_yaw = self._goal(task, color, cubes)
+        self._place(path, goal, goal_yaw, in_hand, tcp, R, retreat)
+
+    # ---- planning: the phases ----------------------------------------------------------------
+    def _jaw(self, path: JointPath, grip: float, grip_now: float, extra_ticks: int) -> None:
+        """Step the jaw target to `grip` and hold the arm while the jaw gets from the measured
+        `grip_now` to where it stops (`GRIP_STALL` on a cube when closing), plus `extra_ticks`.
+        Anchored to the measured jaw, a replan mid-way resumes rather than restarts it."""
+        stop = max(grip, GRIP_STALL) if grip < grip_now else grip - 2.0
+        ticks = int(np.ceil(max(0.0, abs(grip_now - stop)) / JAW_UNITS_PER_TICK))
+        path.q = self._with_grip(path.q, grip)
+        path.hold(ticks + extra_ticks)
+
+    def _open(self, path: JointPath) -> None:
+        """Open the jaws from their measured value and wait until they are open."""
+        grip_now = float(sim_to_so100(path.q)[5])
+        if grip_now < GRIP_OPEN - 2.0:
+            self._jaw(path, GRIP_OPEN, grip_now, self.config.open_hold_ticks)
+
+    def _back_off(self, path: JointPath, tcp: np.ndarray) -> None:
+        """Open the jaws (from where they are) and rise to the carry height."""
+        cfg = self.config
+        if tcp[2] < cfg.carry_height - 0.01:
+            self._open(path)
+            self._move_to(path, tcp + [0, 0, cfg.carry_height - tcp[2]], None)
+
+    def _release(self, path: JointPath, tcp: np.ndarray, retreat: bool) -> None:
+        """Open the jaws from their measured value, let the cube drop free, then (`retreat`)
+        rise. Without the retreat the path ends at the release point, where a replan after
+        the release starts too (a retreat that stops would be a deceleration it skips)."""
+        self._open(path)
+        if retreat:
+            self._move_to(path, tcp + [0, 0, self.config.retreat_height], None)
+
+    def _pick(
+        self, path: JointPath, cube: np.ndarray, tcp: np.ndarray, others: tuple[np.ndarray, ...]
+    ) -> None:
+        """Above the cube, straight down, close (from the measured jaw). The lift is
+        `_place`'s, the same one a replan with the cube in the hand makes."""
+        cfg = self.config
+        yaw = self._grasp_yaw(cube[:3], _yaw(cube[3:]), others)
+        quat = fingers_down_quat(yaw)
+        x_axis = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+        # TCP such that the cube centre lands at GRASP_IN_TCP: TCP = c - R @ g.
+        grasp = cube[:3] - GRASP_IN_TCP[0] * x_axis - np.array([0, 0, GRASP_IN_TCP[1]])
+        grasp[2] = max(grasp[2], CUBE_HALF - GRASP_IN_TCP[1])
+        above = grasp + [0, 0, cfg.approach_height]
+        at_grasp = np.linalg.norm(tcp - grasp) < cfg.near_tol
+        xy_off = float(np.linalg.norm(tcp[:2] - grasp[:2]))
+        over = xy_off < cfg.near_tol and tcp[2] > grasp[2]
+        grip = float(sim_to_so100(path.q)[5])
+        closing = at_grasp and GRIP_SHUT <= grip < GRIP_OPEN - 1.0  # a grasp under way
+        if not closing:
+            if grip < GRIP_OPEN - 5:  # closed on nothing (or carried empty): open first
+                self._open(path)
+            if not at_grasp:
+                if not over:
+                    if tcp[2] < above[2] - 0.02 and xy_off > cfg.lift_clear_tol:
+                        lift = tcp + [0, 0, above[2] - tcp[2]]  # get clear of the cubes first
+                        self._move_to(path, lift, None, grip=GRIP_OPEN, stop=False)
+                    self._move_to(path, above, quat, grip=GRIP_OPEN)
+                self._descend(path, grasp, quat, above[2], GRIP_OPEN)
+            grip = GRIP_OPEN
+        self._jaw(path, GRIP_CLOSED, grip, cfg.close_hold_ticks)
+
+    def _place(
+        self,
+        path: JointPath,
+        goal: np.ndarray,
+        goal_yaw: float | None,
+        cube: np.ndarray,
+        tcp: np.ndarray,
+        R: np.ndarray,
+        retreat: bool,
+    ) -> None:
+        """Lift and carry the cube (squeezing) above `goal`, down, open, (`retreat`) rise."""
+        cfg = self.config
+        path.q = self._with_grip(path.q, GRIP_CLOSED)  # keep squeezing while carrying
+        # Keep the cube where it is in the hand: the cube offset in the TCP frame.
+        off_tcp = R.T @ (cube[:3] - tcp)  # (3,)
+        cube_yaw = _yaw(cube[3:])
+        tcp_yaw = np.arctan2(R[1, 0], R[0, 0])
+        rel = cube_yaw - tcp_yaw  # cube yaw in the hand
+        want = goal_yaw - rel if goal_yaw is not None else tcp_yaw
+        yaw = self._grasp_yaw(goal, want)
+        quat = fingers_down_quat(yaw)
+        R_goal = _rot_down(yaw)
+        tcp_goal = goal - R_goal @ off_tcp
+        carry = tcp_goal.copy()
+        carry[2] = max(cfg.carry_height, tcp_goal[2] + 0.02)
+        far = np.linalg.norm(tcp[:2] - carry[:2]) > cfg.near_tol
+        if tcp[2] < carry[2] - 0.015 and far:
+            self._move_to(path, tcp + [0, 0, carry[2] - tcp[2]], None, stop=False)
+        if far:
+            self._move_to(path, carry, quat)
+        # Release only once the TCP is where IK can take it (IK may stop short of tcp_goal).
+        arrived = False
+        if np.linalg.norm(tcp - tcp_goal) < 0.015:
+            reach, _ = self.ik.forward(self._solve(path.q, tcp_goal, quat))
+            arrived = bool(np.linalg.norm(tcp - reach) < cfg.pos_tol)
+        if not arrived:
+            self._descend(path, tcp_goal, quat, carry[2], None)
+            path.hold(cfg.settle_ticks)
+        path.q = self._with_grip(path.q, GRIP_STALL)  # open from where the jaw stalled
+        self._release(path, tcp_goal, retreat)
+
+    def _goal(
+        self, task: Task, color: str, cubes: dict[str, np.ndarray]
+    ) -> tuple[np.ndarray, float | None]:
+        """Where to release cube `color`: its centre [m], and the yaw to align it with [rad]."""
+        if isinstance(task, PickPlace):
+            return np.array([*BIN_POS, BIN_WALL_HEIGHT + CUBE_HALF + 0.02]), None
+        if isinstance(task, Stack):
+            b = cubes[task.bottom]
+            return b[:3] + [0, 0, 2 * CUBE_HALF + 0.003], _yaw(b[3:])
+        if isinstance(task, Sort):
+            zone = np.asarray(ZONE_POS[color])
+            # Aim a little inside the zone towards the base: the far zone is at the edge of
+            # the fingers-down workspace.
+            xy = zone - ZONE_INWARD * zone / np.linalg.norm(zone)
+            return np.array([*xy, CUBE_HALF + 0.004]), 0.0
+        raise TypeError(f"the scripted expert cannot do task {task.spec}")
+
+    # ---- helpers -----------------------------------------------------------------------------
+    def _in_hand(self, tcp: np.ndarray, R: np.ndarray, cube_pos: np.ndarray) -> bool:
+        """The cube sits between the jaws, where a grasp puts it."""
+        return bool(np.linalg.norm(R.T @ (cube_pos - tcp) - GRASP_IN_TCP) < 0.015)
+
+    def _grasp_yaw(
+        self, pos: np.ndarray, cube_yaw: float, avoid: tuple[np.ndarray, ...] = ()
+    ) -> float:
+        """The jaw yaw [rad] in {cube_yaw + k pi/2}: close to the arm's natural yaw at `pos`,
+        with the open moving jaw kept clear of the bin walls and of the points in `avoid`."""
+        natural = np.arctan2(pos[1], pos[0]) + np.pi / 2
+        best, best_cost = natural, np.inf
+        for k in range(-3, 4):
+            yaw = cube_yaw + k * np.pi / 2
+            turn = abs(_wrap(yaw - natural))
+            if turn > 0.75 * np.pi:  # beyond what the wrist roll does comfortably
+                continue
+            x_axis = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+            jaw_tip = pos[:2] - MOVING_JAW_REACH * x_axis[:2]  # the open moving jaw
+            cost = turn + 4.0 * _bin_wall_overlap(jaw_tip)
+            for p in avoid:
+                cost += 4.0 * max(0.0, 0.035 - float(np.linalg.norm(jaw_tip - p[:2]))) / 0.035
+            if cost < best_cost:
+                best, best_cost = yaw, cost
+        return float(best)
+
+    def _with_grip(self, q: np.ndarray, grip: float) -> np.ndarray:
+        out = q.copy()
+        out[5] = so100_to_sim(np.r_[np.zeros(5), grip])[5]
+        return out
+
+    def _solve(self, q0: np.ndarray, pos: np.ndarray, quat: np.ndarray | None) -> np.ndarray:
+        """IK from `q0`; if that sticks (e.g. the wrist roll at its limit), from fresh seeds
+        with the roll set for the wanted yaw, then with the wrist allowed to tilt."""
+        tol = self.config.pos_tol
+        r = self.ik.solve(q0, pos, quat, orientation_cost=0.5)
+        if quat is None or (r.pos_err < tol and r.rot_err < 0.05):
+            return r.q
+        R = np.empty(9)
+        mujoco.mju_quat2Mat(R, quat)
+        roll = _wrap(np.arctan2(R[3], R[0]) - np.arctan2(pos[1], pos[0]) - np.pi / 2)
+        best = r
+        seeds = (roll, -roll) if r.rot_err > 0.3 else ()  # the yaw is off: a stuck wrist roll
+        for seed_roll in seeds:
+            q_seed = q0.copy()
+            q_seed[0] = np.arctan2(pos[1], pos[0])
+            q_seed[4] = seed_roll
+            r = self.ik.solve(q_seed, pos, quat, orientation_cost=0.5)
+            if r.pos_err + 0.05 * r.rot_err < best.pos_err + 0.05 * best.rot_err:
+                best = r
+            if r.pos_err < tol and r.rot_err < 0.05:
+                return r.q
+        r = self.ik.solve(best.q, pos, quat, orientation_cost=0.05)  # let the wrist tilt
+        return r.q if r.pos_err < best.pos_err else best.q
+
+    def _move_to(
+        self,
+        path: JointPath,
+        pos: np.ndarray,
+        quat: np.ndarray | None,
+        grip: float | None = None,
+        stop: bool = True,
+    ) -> None:
+        q = self._solve(path.q, np.asarray(pos, dtype=np.float64), quat)
+        if grip is not None:
+            q = self._with_grip(q, grip)
+        path.move(q, stop=stop)
+
+    def _descend(
+        self,
+        path: JointPath,
+        pos: np.ndarray,
+        quat: np.ndarray,
+        top_z: float,
+        grip: float | None,
+    ) -> None:
+        """Straight down to `pos` from `top_z` [m], through a midpoint (joint interpolation
+        bows otherwise) that is dropped once the TCP is below it."""
+        tcp, _ = self.ik.forward(path.q)
+        mid = np.array([pos[0], pos[1], (top_z + pos[2]) / 2])
+        if tcp[2] > mid[2] + 0.005:
+            self._move_to(path, mid, quat, grip=grip, stop=False)
+        self._move_to(path, pos, quat, grip=grip)
+
+
+def _wrap(a: float) -> float:
+    """Angle [rad] wrapped to [-pi, pi)."""
+    return float((a + np.pi) % (2 * np.pi) - np.pi)
+
+
+def _bin_wall_overlap(xy: np.ndarray) -> float:
+    """1 when `xy` [m] lies on (or within 1.5 cm of) a bin wall, 0 well clear of them."""
+    d = np.abs(np.asarray(xy) - np.asarray(BIN_POS))  # (2,)
+    outer = BIN_INNER_HALF + 0.008 + 0.015
+    if np.all(d < outer) and np.max(d) > BIN_INNER_HALF - 0.015:
+        return 1.0
+    return 0.0
+
+
+def _in_bin(xy: np.ndarray) -> bool:
+    """`xy` [m] lies within the bin's walls."""
+    return bool(np.all(np.abs(np.asarray(xy) - np.asarray(BIN_POS)) < BIN_INNER_HALF))
+
+
+def _yaw(quat: np.ndarray) -> float:
+    """Yaw [rad] about world z of a wxyz quaternion."""
+    w, x, y, z = quat
+    return float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
+
+
+def _rot_down(yaw: float) -> np.ndarray:
+    """(3, 3) rotation of `fingers_down_quat(yaw)`."""
+    R = np.empty(9)
+    mujoco.mju_quat2Mat(R, fingers_down_quat(yaw))
+    return R.reshape(3, 3)
+
+
+__all__ = ["ExpertConfig", "ScriptedExpert"]

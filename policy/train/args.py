@@ -1,0 +1,72 @@
+"""The `lerobot-train` arguments for a finetune base, and the post-training stats check.
+
+`tiny` trains SmolVLA from scratch on the locally built tiny SmolVLM (`--policy.type=smolvla
+--policy.vlm_model_name=DIR --policy.load_vlm_weights=false` plus the tiny shapes of
+`policy.smolvla.offline`); a checkpoint PATH or a Hub id uses `--policy.path`.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+from safetensors.numpy import load_file
+
+from policy.features import ACTION, STATE
+from policy.smolvla.checkpoint import CheckpointMismatch, is_hub_id, read_config, resolve_checkpoint
+from policy.smolvla.offline import POLICY_SETTINGS, SIZES, build_smolvlm_dir
+
+
+def base_args(policy: str, device: str, cache_dir: Path | None) -> list[str]:
+    """`--policy.*` arguments for the base `policy` (`tiny` | PATH | HUB_ID)."""
+    common = ["--policy.push_to_hub=false", f"--policy.device={device}"]
+    if policy == "tiny":
+        vlm = build_smolvlm_dir("tiny", cache_dir)
+        res = SIZES["tiny"].image_size
+        settings = [f"--policy.{k}={v}" for k, v in POLICY_SETTINGS["tiny"].items()]
+        return [
+            "--policy.type=smolvla",
+            f"--policy.vlm_model_name={vlm}",
+            "--policy.load_vlm_weights=false",
+            f"--policy.resize_imgs_with_padding=[{res},{res}]",
+            *settings,
+            *common,
+        ]
+    if is_hub_id(policy):
+        return [f"--policy.path={policy}", *common]
+    ckpt = resolve_checkpoint(policy)
+    from policy.smolvla.backend import ensure_vlm_dir
+
+    # a clear error for a malformed config before the trainer starts
+    ensure_vlm_dir(str(read_config(ckpt).get("vlm_model_name", "")))
+    return [f"--policy.path={ckpt}", *common]
+
+
+def _processor_stats(ckpt: Path, which: str) -> dict[str, np.ndarray]:
+    spec = json.loads((ckpt / f"policy_{which}.json").read_text())
+    out: dict[str, np.ndarray] = {}
+    for step in spec.get("steps", []):
+        if "state_file" in step:
+            out.update(load_file(str(ckpt / step["state_file"])))
+    return out
+
+
+def check_trained_stats(ckpt: Path, dataset_root: Path) -> None:
+    """The checkpoint normalizes state and action with the dataset's mean/std (lerobot#1763
+    made this silently false once); `CheckpointMismatch` if not."""
+    ds = json.loads((dataset_root / "meta" / "stats.json").read_text())
+    pre = _processor_stats(ckpt, "preprocessor")
+    post = _processor_stats(ckpt, "postprocessor")
+    for key, stats in ((STATE, pre), (ACTION, post)):
+        for stat in ("mean", "std"):
+            got = stats.get(f"{key}.{stat}")
+            want = np.asarray(ds[key][stat], np.float32)
+            if got is None or not np.allclose(got, want, rtol=1e-4, atol=1e-4):
+                raise CheckpointMismatch(
+                    f"{ckpt}: the {key} {stat} it normalizes with ({got}) is not the dataset's "
+                    f"({want}); the policy would see unnormalized joints"
+                )
+
+
+__all__ = ["base_args", "check_trained_stats"]

@@ -1,0 +1,315 @@
+"""A SmolVLA finetune as a job: lerobot's trainer (`lerobot-train`) in a subprocess, offline.
+
+`FinetuneJob(request).start()` checks the datasets (no episodes -> `NoEpisodesError`) and the
+base, takes the one-finetune-at-a-time lock (else `FinetuneBusy`), merges several datasets
+(`policy.train.data`), then runs `lerobot-train` in its own process group and parses its
+log (`step:N ... loss:X`) into `progress()` snapshots. `cancel()` terminates the group; the
+checkpoints saved before stay intact. The CLI (`app/cli/finetune.py`) and the UI panel use
+this same class. Bases: `tiny` (a tiny SmolVLA from scratch on a locally built SmolVLM), a
+checkpoint PATH (`--policy.path`), or a Hub id (online only). lerobot 0.6.1 normalizes with
+the training dataset's stats also when finetuning from a path (the lerobot#1763 fix); after
+training the checkpoint's action stats are compared with the dataset's, loudly.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Final
+
+from policy.features import IMAGE_PREFIX
+from policy.smolvla.checkpoint import (
+    BASE_CAMERA_ALIASES,
+    check_features,
+    is_hub_id,
+    read_config,
+    resolve_checkpoint,
+)
+from policy.smolvla.offline import DEFAULT_CACHE
+from policy.train.args import base_args, check_trained_stats
+from policy.train.data import (
+    FinetuneError,
+    NoEpisodesError,
+    check_datasets,
+    merge_datasets,
+    repair_last_link,
+)
+from policy.train.lock import FinetuneBusy, FinetuneLock, finetune_running, signal_group
+
+STEP_LINE: Final = re.compile(r"\bstep:(\d+(?:\.\d+)?)([KMBT]?)\b.*?\bloss:(\S+)")
+SUFFIX: Final = {"": 1, "K": 1_000, "M": 1_000_000, "B": 10**9, "T": 10**12}
+STATES: Final = ("idle", "preparing", "running", "done", "failed", "cancelled")
+
+
+@dataclass(frozen=True)
+class FinetuneRequest:
+    """What to train: `datasets` dirs, the base `policy` (`tiny` | PATH | HUB_ID), `steps`
+    optimizer steps at `batch_size`, into the new run dir `out_dir`."""
+
+    datasets: tuple[Path, ...]
+    policy: str
+    steps: int
+    batch_size: int
+    out_dir: Path
+    save_freq: int = 0  # [steps] between checkpoints; 0 = about 4 per run
+    log_freq: int = 1  # [steps] between log lines (each gives a loss point)
+    device: str = "cpu"
+    cache_dir: Path | None = None  # where the tiny SmolVLM dir is built
+
+    def __post_init__(self) -> None:
+        if self.steps <= 0 or self.batch_size <= 0:
+            raise FinetuneError(
+                f"steps and batch size must be positive, got {self.steps}, {self.batch_size}"
+            )
+        if self.save_freq < 0 or self.log_freq <= 0:
+            raise FinetuneError(f"bad save_freq {self.save_freq} / log_freq {self.log_freq}")
+
+    @property
+    def checkpoint_every(self) -> int:
+        return self.save_freq or max(1, self.steps // 4)
+
+
+@dataclass(frozen=True)
+class FinetuneProgress:
+    """A snapshot of a job; times [s]."""
+
+    state: str  # one of STATES
+    step: int
+    total: int
+    loss: tuple[tuple[int, float], ...]  # (step, loss) points, in order
+    eta_s: float | None  # None until two steps are seen
+    elapsed_s: float
+    log_tail: tuple[str, ...]
+    checkpoint: Path | None  # newest complete pretrained_model dir, once there is one
+    error: str | None = None
+
+    @property
+    def finished(self) -> bool:
+        return self.state in ("done", "failed", "cancelled")
+
+
+def parse_step(line: str) -> tuple[int, float] | None:
+    """(step, loss) from a lerobot-train metrics line, else None."""
+    m = STEP_LINE.search(line)
+    if m is None:
+        return None
+    try:
+        return int(float(m.group(1)) * SUFFIX[m.group(2)]), float(m.group(3))
+    except ValueError:
+        return None
+
+
+def trainer_command() -> list[str]:
+    """`lerobot-train` of this interpreter's environment."""
+    script = Path(sys.executable).with_name("lerobot-train")
+    if script.is_file():
+        return [str(script)]
+    return [sys.executable, "-m", "lerobot.scripts.lerobot_train"]
+
+
+@dataclass
+class _Live:
+    state: str = "idle"
+    step: int = 0
+    loss: list[tuple[int, float]] = field(default_factory=list)
+    first: tuple[int, float] | None = None  # (step, wall time) of the first step seen
+    last: tuple[int, float] | None = None
+    error: str | None = None
+    checkpoint: Path | None = None
+
+
+class FinetuneJob:
+    """One finetune; `start()` returns at once, the training runs in the background."""
+
+    def __init__(self, request: FinetuneRequest, lock_path: str | Path | None = None) -> None:
+        self.request = request
+        self.lock_path = Path(lock_path or DEFAULT_CACHE / "finetune.lock")
+        self._lock = FinetuneLock(self.lock_path)
+        self.merged_root = request.out_dir.with_name(request.out_dir.name + ".dataset")
+        self._live = _Live()
+        self._tail: deque[str] = deque(maxlen=40)
+        self._mutex = threading.Lock()
+        self._proc: subprocess.Popen[str] | None = None
+        self._cancel = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._t0 = 0.0
+
+    # ---- control ------------------------------------------------------------------------
+    def start(self) -> None:
+        """Check, lock and launch; raises `NoEpisodesError`, `FinetuneBusy`, `FinetuneError`
+        or `CheckpointMismatch` before anything runs."""
+        req = self.request
+        if self._thread is not None:
+            raise FinetuneError("this job was already started")
+        infos = check_datasets(req.datasets)
+        if req.out_dir.exists():
+            raise FinetuneError(f"{req.out_dir} exists; choose a new --out dir")
+        if len(infos) > 1 and self.merged_root.exists():
+            raise FinetuneError(f"{self.merged_root} exists; choose a new --out dir")
+        rename: dict[str, str] = {}
+        if is_hub_id(req.policy):
+            if os.environ.get("HF_HUB_OFFLINE", "0") not in ("0", "", "false"):
+                raise FinetuneError(
+                    f"base {req.policy!r} is on the Hugging Face hub, but HF_HUB_OFFLINE is set; "
+                    "use 'tiny' or a local checkpoint"
+                )
+            rename = {
+                IMAGE_PREFIX + c: IMAGE_PREFIX + a
+                for c, a in BASE_CAMERA_ALIASES.items()
+                if c in infos[0].cameras
+            }
+        elif req.policy != "tiny":
+            mapping = check_features(read_config(resolve_checkpoint(req.policy)), infos[0].cameras)
+            rename = {IMAGE_PREFIX + c: k for c, k in mapping.items() if k != IMAGE_PREFIX + c}
+        self._lock.acquire(f"pid {os.getpid()}, out {req.out_dir}")
+        try:
+            args = base_args(req.policy, req.device, req.cache_dir)
+        except Exception:
+            self._lock.release()
+            raise
+        if rename:
+            args.append(f"--rename_map={json.dumps(rename)}")
+        self._t0 = time.monotonic()
+        self._set(state="preparing")
+        self._thread = threading.Thread(
+            target=self._run, args=(infos, args), name="finetune", daemon=True
+        )
+        self._thread.start()
+
+    def cancel(self, timeout_s: float = 20.0) -> FinetuneProgress:
+        """Stop the training (SIGTERM to its process group, SIGKILL after `timeout_s` [s])."""
+        self._cancel.set()
+        proc = self._proc
+        if proc is not None and proc.poll() is None:
+            signal_group(proc, 15)
+            try:
+                proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                signal_group(proc, 9)
+        return self.wait(timeout_s + 10.0)
+
+    def wait(self, timeout_s: float | None = None) -> FinetuneProgress:
+        """Block until the job ends (or `timeout_s` [s]); returns the latest snapshot."""
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+        return self.progress()
+
+    def progress(self) -> FinetuneProgress:
+        with self._mutex:
+            live = self._live
+            eta = None
+            if live.first and live.last and live.last[0] > live.first[0]:
+                rate = (live.last[1] - live.first[1]) / (live.last[0] - live.first[0])  # [s/step]
+                eta = max(0.0, (self.request.steps - live.step) * rate)
+            if live.state == "done":
+                eta = 0.0
+            return FinetuneProgress(
+                state=live.state,
+                step=live.step,
+                total=self.request.steps,
+                loss=tuple(live.loss),
+                eta_s=eta,
+                elapsed_s=(time.monotonic() - self._t0) if self._t0 else 0.0,
+                log_tail=tuple(self._tail),
+                checkpoint=live.checkpoint,
+                error=live.error,
+            )
+
+    # ---- internals ----------------------------------------------------------------------
+    def _set(self, **kw: object) -> None:
+        with self._mutex:
+            for k, v in kw.items():
+                setattr(self._live, k, v)
+
+    def _run(self, infos: list, args: list[str]) -> None:
+        req = self.request
+        try:
+            root = infos[0].root if len(infos) == 1 else merge_datasets(infos, self.merged_root)
+            if self._cancel.is_set():
+                self._set(state="cancelled")
+                return
+            cmd = [
+                *trainer_command(),
+                *args,
+                f"--dataset.repo_id=local/{root.name}",
+                f"--dataset.root={root}",
+                "--dataset.video_backend=pyav",
+                f"--output_dir={req.out_dir}",
+                f"--steps={req.steps}",
+                f"--batch_size={req.batch_size}",
+                "--num_workers=0",
+                f"--save_freq={req.checkpoint_every}",
+                f"--log_freq={req.log_freq}",
+                "--wandb.enable=false",
+            ]
+            self._tail.append("$ " + " ".join(cmd))
+            code = self._train(cmd)
+            ckpt = repair_last_link(req.out_dir)
+            self._set(checkpoint=ckpt)
+            if self._cancel.is_set():
+                self._set(state="cancelled")
+            elif code != 0:
+                self._set(state="failed", error=f"lerobot-train exited with code {code}")
+            elif ckpt is None:
+                self._set(state="failed", error=f"no checkpoint was saved under {req.out_dir}")
+            else:
+                check_trained_stats(ckpt, root)
+                self._set(state="done", step=req.steps)
+        except Exception as e:  # reported in the snapshot, never swallowed
+            self._set(state="failed", error=f"{type(e).__name__}: {e}")
+            self._tail.append(f"error: {type(e).__name__}: {e}")
+        finally:
+            self._lock.release()
+
+    def _train(self, cmd: list[str]) -> int:
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", "HF_DATASETS_OFFLINE": "1"}
+        if not is_hub_id(self.request.policy):
+            env["HF_HUB_OFFLINE"] = "1"
+        proc = subprocess.Popen(
+            cmd,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            bufsize=1,
+            env=env,
+            start_new_session=True,  # its own process group, for cancel
+        )
+        self._proc = proc
+        if self._cancel.is_set():  # cancelled while preparing
+            signal_group(proc, 15)
+        self._set(state="running")
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            line = line.rstrip().split("\r")[-1]  # keep the last of tqdm's redraws
+            self._tail.append(line)
+            parsed = parse_step(line)
+            if parsed is not None:
+                now = time.monotonic()
+                with self._mutex:
+                    live = self._live
+                    live.step = parsed[0]
+                    live.loss.append(parsed)
+                    live.first = live.first or (parsed[0], now)
+                    live.last = (parsed[0], now)
+        return proc.wait()
+
+
+__all__ = [
+    "STATES",
+    "FinetuneBusy",
+    "FinetuneError",
+    "FinetuneJob",
+    "FinetuneProgress",
+    "FinetuneRequest",
+    "NoEpisodesError",
+    "finetune_running",
+    "parse_step",
+]
