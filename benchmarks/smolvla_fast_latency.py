@@ -290,7 +290,9 @@ def run(rounds: int, names: list[str], autocast: bool = True, busy: int = 0) -> 
             "params_mb": param_mb(pol) if name != "stock-autocast" else param_mb(policy),
             "peak_rss_delta_mb": peak[name] / 2**20,
             "warm_up_s": warm_s.get(name, 0.0),
-            "threads_at_end": ", ".join(c.summary() for c in getattr(pol, "thread_choosers", [])),
+            "threads_at_end": ", ".join(
+                c.summary() for c in getattr(runner, "thread_choosers", ())
+            ),
             "preset": sf.get_preset(name).summary if name in sf.PRESETS else name,
             **agree[name],
         }

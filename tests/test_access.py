@@ -47,4 +47,4 @@ def test_a_short_passcode_is_one_clear_line(capsys: pytest.CaptureFixture[str]) 
 
     assert main(["serve", "--port", "0", "--teacher-passcode", "ab"]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.startswith("error: ") and "at least 4 characters" in err and "\n" not in err
+    assert err.startswith("error: ") and "4 to 64 characters" in err and "\n" not in err

@@ -27,7 +27,7 @@ def test_warm_up_does_not_block_the_tick_and_shows_in_the_panel(
         release.set()
         switch = app.runtime.policy.fast
         assert switch.wait(timeout=300), app.runtime.policy.speed_status()
-        choosers = switch.handle.fast.thread_choosers  # no chunk served yet: warm-up forgotten
+        choosers = switch.handle.thread_choosers  # no chunk served yet: warm-up forgotten
         assert choosers and all(sum(c.calls.values()) == 0 for c in choosers)
         app.panel.refresh()
         assert "inference: fast (fast: bf16" in app.panel.counters.content

@@ -27,16 +27,14 @@ def panel_env(tmp_path: Path):
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     runtime = PolicyRuntime(env.model, ScriptedExpert(env.model), AsyncConfig())
     messages: list[tuple[str, str]] = []
-    changed: list[bool] = []
     panel = FinetunePanel(
         server,
         runtime,
         data,
         lambda lvl, text: messages.append((lvl, text)),
-        lambda: changed.append(True),
     )
     try:
-        yield panel, data, messages, changed, runtime
+        yield panel, data, messages, runtime
     finally:
         runtime.close()
         server.stop()
@@ -62,7 +60,7 @@ def _write_demos(data: Path, name: str, episodes: int = 2, ticks: int = 8) -> No
 
 
 def test_start_without_datasets_is_refused(panel_env) -> None:
-    panel, _, messages, _, _ = panel_env
+    panel, _, messages, _ = panel_env
     assert panel.base.options[0].startswith("tiny")
     assert "lerobot/smolvla_base" not in panel.base.options  # HF_HUB_OFFLINE=1 in tests
     panel._start()
@@ -73,7 +71,7 @@ def test_start_without_datasets_is_refused(panel_env) -> None:
 def test_finetune_from_the_panel_then_use_and_evaluate(panel_env, monkeypatch) -> None:
     import policy.train.job as finetune
 
-    panel, data, messages, changed, runtime = panel_env
+    panel, data, messages, runtime = panel_env
     monkeypatch.setattr(finetune, "DEFAULT_CACHE", data.parent / "cache")
     _write_demos(data, "demos")
     panel.refresh()
@@ -84,7 +82,7 @@ def test_finetune_from_the_panel_then_use_and_evaluate(panel_env, monkeypatch) -
     _wait(lambda: panel.job.progress().finished, messages)
     p = panel.job.progress()
     assert p.state == "done", (p.error, messages)
-    _wait(lambda: bool(changed), messages)
+    _wait(lambda: any(o.startswith("checkpoint: runs/") for o in panel.policy.options), messages)
     new = next(label for label in panel.policy.options if label.startswith("checkpoint: runs/"))
     assert panel.policy.value == new
     assert panel.bar.value == pytest.approx(100.0)

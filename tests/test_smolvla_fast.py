@@ -8,8 +8,6 @@ actions (after lerobot's postprocessor), for the same weights, inputs and `noise
 from __future__ import annotations
 
 import re
-import threading
-import time
 import warnings
 from pathlib import Path
 from typing import Any
@@ -234,16 +232,6 @@ def test_preset_flags_do_what_they_say(tiny: Any, preset: str, steps: int, pad: 
     assert sizes == [(len(CAMERAS), pad)]  # both cameras in one batched call
 
 
-def test_restore_gives_stock_outputs(tiny: Any) -> None:
-    policy, _, post, batch, noise = tiny
-    stock = _actions(post, _run(policy, batch, noise))
-    handle = sf.accelerate(policy, "fast")
-    assert not torch.equal(_actions(post, _run(handle, batch, noise)), stock)
-    handle.restore()
-    assert not handle.active and handle.fast is None
-    assert torch.equal(_actions(post, _run(handle, batch, noise)), stock)
-
-
 def test_stock_preset_is_stock(tiny: Any) -> None:
     policy, _, post, batch, noise = tiny
     handle = sf.accelerate(policy, "stock")
@@ -265,44 +253,6 @@ def test_presets_describe_themselves() -> None:
     assert "per-chunk expert cache" in sf.PRESETS["fast"].summary
     assert "5 flow steps" in sf.PRESETS["fast-5steps"].summary
     assert sf.PRESETS["stock"].summary == "stock"
-
-
-def test_warm_up_runs_in_the_background_while_stock_serves(tiny: Any) -> None:
-    policy, _, post, batch, noise = tiny
-    deferred = sf.FastPreset("deferred", bf16=True, sdpa=True)
-    handle = sf.accelerate(policy, deferred)
-    handle._active = False  # as a handle starts that must warm up before it serves
-    handle.ready.clear()
-    returned = threading.Event()
-    got: list[tuple[str, BaseException | None, bool]] = []
-
-    def on_ready(h: sf.FastHandle, error: BaseException | None) -> None:
-        # waits for the caller: if warm_up_async blocked until here, this would time out
-        got.append((threading.current_thread().name, error, returned.wait(timeout=30)))
-
-    t0 = time.perf_counter()
-    thread = sf.warm_up_async(handle, batch, on_ready)
-    call_s = time.perf_counter() - t0
-    returned.set()
-    stock = _actions(post, _run(policy, batch, noise))
-    thread.join(timeout=60)
-    assert handle.ready.is_set() and handle.active
-    assert len(got) == 1
-    name, error, caller_returned_first = got[0]
-    assert error is None and caller_returned_first and name.startswith("smolvla-warm-")
-    assert call_s < 1.0
-    assert handle.warm_up_s is not None and handle.warm_up_s > 0
-    assert sf.relative_error(_actions(post, _run(handle, batch, noise)), stock) < 0.01
-
-
-def test_a_failed_warm_up_stays_stock_and_says_so(tiny: Any) -> None:
-    policy, _, _, batch, noise = tiny
-    handle = sf.accelerate(policy, "fast")
-    got: list[BaseException | None] = []
-    with pytest.warns(sf.FastPathWarning, match="warm-up failed"):
-        sf.warm_up_async(handle, {"task": "no images"}, lambda h, e: got.append(e)).join(60)
-    assert isinstance(got[0], Exception) and not handle.active
-    assert "warm-up failed" in handle.fallback_reason
 
 
 def test_few_threads_restores_the_process_setting(tiny: Any) -> None:
@@ -329,7 +279,7 @@ def test_adaptive_threads_run_each_phase_on_its_chosen_count(tiny: Any) -> None:
     policy, _, _, batch, noise = tiny
     before = torch.get_num_threads()
     handle = sf.accelerate(policy, "fast")
-    choosers = handle.fast.thread_choosers
+    choosers = handle.thread_choosers
     assert [c.name for c in choosers] == ["vision", "KV fill", "denoise step"]
     seen: list[tuple[int, int]] = []  # (threads in the denoise step, the chooser's pick)
     denoise = choosers[2]

@@ -10,7 +10,6 @@ A refused click or key does nothing but show the browser a notification. Events 
 from __future__ import annotations
 
 import inspect
-import ipaddress
 import logging
 import os
 import time
@@ -20,6 +19,7 @@ from typing import Any, Final, Protocol
 import viser
 
 from app.classroom.roles import AccessConfig, AccessControl, NotAllowed, Right, generate_passcode
+from policy.net import is_loopback
 
 log = logging.getLogger(__name__)
 
@@ -29,16 +29,6 @@ REPEAT_S: Final = 3.0  # [s] a refusal notice is not repeated within this
 
 class _Event(Protocol):
     client_id: int | None
-
-
-def is_loopback(host: str) -> bool:
-    """True for 127.0.0.0/8, ::1 and 'localhost'; False for 0.0.0.0, a LAN address or a name."""
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 def resolve_passcode(host: str, given: str | None) -> tuple[str | None, bool]:

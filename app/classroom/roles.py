@@ -22,6 +22,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from enum import Enum
 
+from app.limits import INSTRUCTION_MAX_CHARS, INSTRUCTIONS_PER_MINUTE
+
 
 class Role(Enum):
     SPECTATOR = "spectator"
@@ -43,8 +45,8 @@ class AccessConfig:
     passcode: str | None  # None: no teacher passcode (only allowed on loopback)
     loopback: bool  # the server is bound to a loopback address
     idle_timeout_s: float = 120.0
-    max_instruction_chars: int = 200
-    instructions_per_minute: int = 12
+    max_instruction_chars: int = INSTRUCTION_MAX_CHARS
+    instructions_per_minute: int = INSTRUCTIONS_PER_MINUTE
 
     def __post_init__(self) -> None:
         if not self.loopback and not self.passcode:

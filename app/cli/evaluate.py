@@ -96,12 +96,13 @@ def run(args: argparse.Namespace) -> int:
     from scenes.tabletop import CONTROL_HZ
 
     env = TabletopEnv()
-    policy = load_policy(args.policy, env.model, inference=args.inference)
-    switch = getattr(policy, "fast", None)  # SmolVLA: wait for the fast path, so that every
-    if switch is not None:  # episode runs the same path and results do not depend on timing
-        print(f"warming up SmolVLA's {args.inference} path ...", file=sys.stderr, flush=True)
-        switch.wait(timeout=1800.0)
-        print(f"inference: {policy.speed_status()}", file=sys.stderr, flush=True)
+    policy = load_policy(
+        args.policy,
+        env.model,
+        inference=args.inference,
+        wait=True,  # every episode runs the same path: results do not depend on timing
+        say=lambda text: print(text, file=sys.stderr, flush=True),
+    )
     if args.video is not None:
         args.video.mkdir(parents=True, exist_ok=True)
     stride = CONTROL_HZ // args.video_fps

@@ -12,6 +12,7 @@ from pathlib import Path
 
 from app.classroom.gate import resolve_passcode
 from app.errors import CliError
+from app.limits import PASSCODE_MAX_CHARS, PASSCODE_MIN_CHARS
 from app.runtime.policies import INFERENCE_HELP
 
 
@@ -76,10 +77,10 @@ def run(args: argparse.Namespace) -> int:
     _check_bindable(args.host, args.port)
     busy = args.port != 0 and _port_busy(args.host, args.port)
     passcode, generated = resolve_passcode(args.host, args.teacher_passcode)
-    if passcode is not None and len(passcode) < 4:
+    if passcode is not None and not PASSCODE_MIN_CHARS <= len(passcode) <= PASSCODE_MAX_CHARS:
         raise CliError(
-            "the teacher passcode (--teacher-passcode or SMOLVLA_TEACHER_PASSCODE) needs at "
-            "least 4 characters"
+            "the teacher passcode (--teacher-passcode or SMOLVLA_TEACHER_PASSCODE) needs "
+            f"{PASSCODE_MIN_CHARS} to {PASSCODE_MAX_CHARS} characters"
         )
     if not args.idle_timeout > 0:
         raise CliError(f"--idle-timeout must be > 0 seconds, got {args.idle_timeout}")

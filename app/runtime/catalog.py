@@ -13,10 +13,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Final
 
-BUILTIN_CHOICES: Final = {
-    "scripted (expert)": "scripted",
-    "tiny (random SmolVLA)": "tiny",
-}
+from app.runtime.policies import BUILTIN, load_policy
+
+BUILTIN_CHOICES: Final = {label: spec for spec, label in BUILTIN.items()}
 RUNS_DIR: Final = "runs"
 
 
@@ -37,7 +36,7 @@ def find_checkpoints(data_dir: str | Path) -> dict[str, Path]:
 
 
 def policy_choices(data_dir: str | Path) -> dict[str, str]:
-    """Dropdown label -> `load_policy_spec` spec: the built-ins, then the checkpoints."""
+    """Dropdown label -> `load_policy` spec: the built-ins, then the checkpoints."""
     found = {f"checkpoint: {k}": str(v) for k, v in find_checkpoints(data_dir).items()}
     return {**BUILTIN_CHOICES, **found}
 
@@ -71,20 +70,21 @@ def quick_eval(
     episodes: int = 5,
     seed: int = 0,
     on_episode: Callable[[int, bool], None] | None = None,
+    inference: str = "fast",
 ) -> QuickEval:
     """Run `spec` on the task `instruction` asks for, `episodes` seeds from `seed`, headless
-    and step-locked (`app.runtime.rollout.run_episode`). Blocks: call from a worker thread."""
+    and step-locked (`app.runtime.rollout.run_episode`), on the `inference` path the app
+    serves (waiting for the fast path as `eval` does). Blocks: call from a worker thread."""
     import math
 
     from app.runtime.rollout import run_episode
-    from policy.smolvla.backend import load_policy_spec
     from scenes.env import TabletopEnv
     from scenes.tasks import TaskSpec
 
     task_name = task_for_instruction(instruction)
     task = TaskSpec.parse(task_name).build()
     env = TabletopEnv()
-    policy = load_policy_spec(spec, env.model)
+    policy = load_policy(spec, env.model, inference=inference, wait=True)
     times = []
     for i in range(episodes):
         r = run_episode(env, task, policy, seed=seed + i, instruction=instruction)

@@ -15,6 +15,7 @@ from collections.abc import Callable
 import mujoco
 import numpy as np
 
+from app.limits import INSTRUCTION_MAX_CHARS
 from app.runtime.observe import SnapshotCameras, observation
 from policy.expert.instructions import parse_instruction
 from policy.runtime.controller import AsyncConfig, AsyncController, ControllerStatus
@@ -24,8 +25,6 @@ from policy.types import Policy
 from scenes.env import TabletopEnv
 
 log = logging.getLogger(__name__)
-
-MAX_INSTRUCTION_CHARS = 200
 
 
 class InstructionRefused(ValueError):
@@ -81,10 +80,10 @@ class PolicyRuntime:
             raise InstructionRefused(
                 "Type an instruction first, e.g. 'put the red cube in the bin'."
             )
-        if len(text) > MAX_INSTRUCTION_CHARS:
+        if len(text) > INSTRUCTION_MAX_CHARS:
             raise InstructionRefused(
                 f"That instruction has {len(text)} characters; the limit is "
-                f"{MAX_INSTRUCTION_CHARS}."
+                f"{INSTRUCTION_MAX_CHARS}."
             )
         if self.policy.name == "scripted":
             try:

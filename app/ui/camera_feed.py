@@ -58,7 +58,6 @@ class CameraFeed:
         self.watched = watched  # None: always render
         self.frames = 0  # rendered by this feed
         self.shown = 0  # passed on from `show`
-        self.enabled = True
         self._shown_at = -float("inf")  # time.monotonic() of the last `show` [s]
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="camera-feed", daemon=True)
@@ -75,7 +74,7 @@ class CameraFeed:
     def show(self, images: dict[str, np.ndarray]) -> None:
         """Show images rendered elsewhere (camera -> image), if they hold all this feed's
         cameras; the feed's own renders pause (see the module docstring). Any thread."""
-        if not self.enabled or not self._watched() or not all(c in images for c in self.cameras):
+        if not self._watched() or not all(c in images for c in self.cameras):
             return
         self.on_frame({c: images[c] for c in self.cameras})
         self._shown_at = time.monotonic()
@@ -90,7 +89,7 @@ class CameraFeed:
 
     def _wanted(self) -> bool:
         """True when the feed should render a frame of its own now."""
-        return self.enabled and self._watched() and not self._borrowing()
+        return self._watched() and not self._borrowing()
 
     def _run(self) -> None:
         try:

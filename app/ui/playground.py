@@ -57,6 +57,7 @@ class Playground:
 
     def __init__(self, config: ServeConfig) -> None:
         self.config = config
+        self._seed = config.seed
         self.env = TabletopEnv()
         self.env.reset(config.seed)
         policy = load_policy(
@@ -66,10 +67,23 @@ class Playground:
             trust_policy_server=config.trust_policy_server,
             inference=config.inference,
         )
-        self._seed = config.seed
         self.sim = SimThread(self.env, on_event=self.notify)
         self.joints = JointTargetDriver()
         self.sim.set_driver(self.joints)
+        self.runtime = PolicyRuntime(
+            self.env.model, policy, AsyncConfig(), on_images=self._show_policy_images
+        )
+        self.teleop = TeleopDriver(self.env.model)
+        self.recorder = Recorder(self.sim, config.data_dir)
+        self._build_server()
+        self._build_header()
+        self._build_panels()
+        self._build_views()
+        self._status_loop = RefreshLoop("status-line", 2.0, self._update_status)
+
+    def _build_server(self) -> None:
+        """The viser server, its theme and framing, the roles and the 3D scene stream."""
+        config = self.config
         self.server = viser.ViserServer(
             host=config.host, port=config.port, label="SmolVLA Playground", verbose=config.verbose
         )
@@ -89,53 +103,51 @@ class Playground:
         cam.up = (0.0, 0.0, 1.0)
         cam.near = 0.01
         self.streamer = SceneStreamer(self.server, self.env.model, self.sim)
-        self.runtime = PolicyRuntime(
-            self.env.model, policy, AsyncConfig(), on_images=lambda ims: self.cameras.show(ims)
-        )
-        self._build_header()
+
+    def _say(self, level: str, text: str) -> None:
+        """`notify` for the panels: (level, text) -> every browser and the log."""
+        self.notify(SimEvent(level, text))
+
+    def _build_panels(self) -> None:
+        """The instruction, teleop, record and finetune panels, in the order they appear."""
         self.panel = PolicyPanel(
             self.server,
             self.sim,
             self.runtime,
             on_run=lambda: self.sim.set_driver(self.runtime.driver),
-            notify=lambda level, text: self.notify(SimEvent(level, text)),
+            notify=self._say,
             gate=self.gate,
         )
-        say = lambda level, text: self.notify(SimEvent(level, text))  # noqa: E731
-        self.teleop = TeleopDriver(self.env.model)
         self.teleop_panel = TeleopPanel(
             self.server,
             self.sim,
             self.runtime,
             self.teleop,
             self.last_instruction,
-            say,
+            self._say,
             gate=self.gate,
         )
-        self.recorder = Recorder(self.sim, config.data_dir)
         self.record_panel = RecordPanel(
             self.server,
             self.recorder,
             self.streamer.meshes,
             self.last_instruction,
-            on_start=lambda: setattr(self.cameras, "enabled", True),  # live preview
-            notify=say,
+            on_datasets_changed=self._datasets_changed,
+            notify=self._say,
             gate=self.gate,
         )
         self.finetune_panel = FinetunePanel(
-            self.server, self.runtime, config.data_dir, say, gate=self.gate
+            self.server,
+            self.runtime,
+            self.config.data_dir,
+            self._say,
+            gate=self.gate,
+            inference=self.config.inference,
         )
-        self._build_views()
-        self.cameras = CameraFeed(
-            self.env.model,
-            self.sim,
-            on_frame=self._on_camera_frame,
-            on_error=lambda msg: self._on_camera_error(msg),
-            rate_hz=config.camera_hz,
-            running=lambda: self.runtime.status().state == "running",
-            watched=lambda: bool(self.server.get_clients()),
-        )
-        self._status_loop = RefreshLoop("status-line", 2.0, self._update_status)
+
+    def _datasets_changed(self) -> None:
+        """A dataset was saved into or trashed: the Finetune panel's lists follow at once."""
+        self.finetune_panel.refresh()
 
     # ---- lifecycle ----------------------------------------------------------------------------
     @property
@@ -214,6 +226,15 @@ class Playground:
                 blank, label="top (camera1) | wrist (camera2)", format="jpeg", jpeg_quality=80
             )
             self.cam_status = gui.add_markdown("")
+        self.cameras = CameraFeed(
+            self.env.model,
+            self.sim,
+            on_frame=self._on_camera_frame,
+            on_error=self._on_camera_error,
+            rate_hz=self.config.camera_hz,
+            running=lambda: self.runtime.status().state == "running",
+            watched=lambda: bool(self.server.get_clients()),
+        )
         with gui.add_folder("Joints", expand_by_default=False):
             lim = so100_limits()
             now = self.env.joints()
@@ -258,6 +279,10 @@ class Playground:
         paused = not self.sim.stats().paused
         self.sim.submit(SetPaused(paused))
         self.pause.label = "Resume" if paused else "Pause"
+
+    def _show_policy_images(self, images: dict[str, np.ndarray]) -> None:
+        """The frames the policy was given, shown instead of rendering the scene again."""
+        self.cameras.show(images)
 
     def _on_camera_frame(self, images: dict[str, np.ndarray]) -> None:
         self.cam_image.image = np.concatenate([images["top"], images["wrist"]], axis=1)

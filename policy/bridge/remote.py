@@ -15,9 +15,7 @@ the peer is trusted.
 
 from __future__ import annotations
 
-import ipaddress
 import pickle  # nosec: lerobot's wire format; peers are loopback or explicitly trusted
-import socket
 import time
 
 import grpc
@@ -28,6 +26,7 @@ from lerobot.transport.utils import grpc_channel_options, send_bytes_in_chunks
 from lerobot.utils.feature_utils import hw_to_dataset_features
 
 from policy.features import IMAGE_SIZE
+from policy.net import is_loopback
 from policy.types import ActionChunk, Observation
 from scenes.so100 import FEATURE_NAMES, so100_limits
 
@@ -42,14 +41,6 @@ def parse_address(address: str) -> tuple[str, int]:
     if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
         raise ValueError(f"a policy server address is HOST:PORT, got {address!r}")
     return host.strip("[]"), int(port)
-
-
-def is_loopback(host: str) -> bool:
-    try:
-        infos = socket.getaddrinfo(host, None)
-    except socket.gaierror as e:
-        raise ValueError(f"cannot resolve policy server host {host!r}: {e}") from e
-    return all(ipaddress.ip_address(info[4][0]).is_loopback for info in infos)
 
 
 class LeRobotRemotePolicy:

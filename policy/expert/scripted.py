@@ -23,44 +23,41 @@ Lengths [m], angles [rad] unless named `_deg`, time in control ticks.
 
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import dataclass
-from typing import Final
 
 import mujoco
 import numpy as np
 
+from policy.expert.grasp import (
+    GRASP_IN_TCP,
+    GRIP_CLOSED,
+    GRIP_EMPTY_OPEN,
+    GRIP_HELD,
+    GRIP_OPEN,
+    GRIP_SHUT,
+    GRIP_STALL,
+    JAW_UNITS_PER_TICK,
+    RELEASE_TOL,
+    cube_in_hand,
+    grasp_yaw,
+    in_bin,
+    quat_yaw,
+    release_goal,
+    rot_down,
+    wrap,
+)
 from policy.expert.instructions import parse_instruction
 from policy.expert.trajectory import JointPath, PathTiming
 from policy.types import ActionChunk, Observation
 from scenes.ik import ArmIK, fingers_down_quat
 from scenes.so100 import sim_to_so100, so100_to_sim
 from scenes.tabletop import (
-    BIN_INNER_HALF,
-    BIN_POS,
-    BIN_WALL_HEIGHT,
     CONTROL_HZ,
     CUBE_HALF,
-    ZONE_POS,
 )
-from scenes.tasks import PickPlace, Sort, Stack, Task
-
-GRIP_OPEN: Final = 32.0  # SO-100 gripper value while approaching (about 4.5 cm between the jaws)
-#: How far the open moving jaw reaches from the cube centre along the closing axis [m].
-MOVING_JAW_REACH: Final = 0.035
-GRIP_CLOSED: Final = 0.0  # commanded when grasping; the jaw stalls on the cube
-GRIP_STALL: Final = 18.3  # measured gripper value with the jaw stalled on a 2.5 cm cube
-#: Measured below this (and above `GRIP_SHUT`) the jaw has closed on the cube; between this and
-#: `GRIP_EMPTY_OPEN` it is half closed or half open.
-GRIP_HELD: Final = 21.5
-#: How fast the jaw servo moves after a step of its target (measured: 32 -> 18 in 3 ticks).
-JAW_UNITS_PER_TICK: Final = 6.0
-GRIP_EMPTY_OPEN: Final = 30.0  # measured above this, the jaws hold nothing
-GRIP_SHUT: Final = 5.0  # measured below this, the jaws closed on nothing
-ZONE_INWARD: Final = 0.015  # [m] release point offset from a zone centre towards the base
-#: Cube centre in the TCP frame when grasped [m]: 2 mm off the fixed jaw's pad, pad height.
-GRASP_IN_TCP: Final = np.array([-0.0065, -0.0050, 0.0])  # (3,)
-RELEASE_TOL: Final = 0.015  # [m] a cube this close to its goal, in a half-open hand, is let go
+from scenes.tasks import PickPlace, Task
 
 
 @dataclass(frozen=True)
@@ -81,6 +78,8 @@ class ExpertConfig:
     continue_tol: float = 0.1
     #: [ticks] how far out of step with the queue a continuing plan may be found.
     continue_shift_ticks: int = 15
+    carry_slack: float = 0.01  # [m] below `carry_height` by this counts as carried high enough
+    ik_rot_tol: float = 0.05  # [rad] accept an IK orientation this close
 
     def __post_init__(self) -> None:
         if not 0 < self.approach_height < 0.2 or self.carry_height <= 0:
@@ -100,7 +99,7 @@ class ScriptedExpert:
     def __init__(self, model: mujoco.MjModel, config: ExpertConfig = ExpertConfig()) -> None:
         self.config = config
         self.ik = ArmIK(model)  # its own MjData, never the env's
-        self._horizon = self.chunk_size  # [ticks] how far the plan of the current call reaches
+        self._ik_lock = threading.Lock()  # `ik` has one MjData: one plan at a time
 
     def reset(self) -> None:
         """Nothing to forget: the expert keeps no plan between chunks."""
@@ -160,13 +159,15 @@ class ScriptedExpert:
     def _plan_obs(self, obs: Observation, horizon: int) -> tuple[JointPath, bool]:
         """The plan from `obs`, at least `horizon` ticks long (or to the end of the task)."""
         task = parse_instruction(obs.task).build()
-        self._horizon = horizon
-        return self._plan(task, so100_to_sim(obs.state), obs.cubes)
+        with self._ik_lock:
+            return self._plan(task, so100_to_sim(obs.state), obs.cubes, horizon)
 
     # ---- planning: which phase the state is in -----------------------------------------------
     def _plan(
-        self, task: Task, q: np.ndarray, cubes: dict[str, np.ndarray]
+        self, task: Task, q: np.ndarray, cubes: dict[str, np.ndarray], horizon: int
     ) -> tuple[JointPath, bool]:
+        """The path from joints `q` [rad] through the task's remaining cubes, planned until it
+        is longer than `horizon` [ticks]; and whether the task is done."""
         cfg = self.config
         path = JointPath(q, cfg.timing)
         tcp, R = self.ik.forward(q)
@@ -174,21 +175,21 @@ class ScriptedExpert:
         color = next((c for c in task.colors if not task.placed(c, cubes)), None)
         if color is None:  # done: open, back off upwards, hold
             self._back_off(path, tcp)
-            return path, tcp[2] >= cfg.carry_height - 0.01
+            return path, tcp[2] >= cfg.carry_height - cfg.carry_slack
         cube = cubes[color]
-        in_hand = self._in_hand(tcp, R, cube[:3]) and GRIP_SHUT < grip < GRIP_EMPTY_OPEN
-        goal, goal_yaw = self._goal(task, color, cubes)
+        in_hand = cube_in_hand(tcp, R, cube[:3]) and GRIP_SHUT < grip < GRIP_EMPTY_OPEN
+        goal, goal_yaw = release_goal(task, color, cubes)
         pending = [c for c in task.colors if c != color and not task.placed(c, cubes)]
         retreat = not pending  # else the next pick lifts straight up out of the release
         if in_hand and grip >= GRIP_HELD and np.linalg.norm(cube[:3] - goal) < RELEASE_TOL:
             self._release(path, tcp, retreat)  # half open at the goal: keep opening
         elif in_hand and grip < GRIP_HELD:
             self._place(path, goal, goal_yaw, cube, tcp, R, retreat)
-        elif isinstance(task, PickPlace) and _in_bin(cube[:2]):
+        elif isinstance(task, PickPlace) and in_bin(cube[:2]):
             self._back_off(path, tcp)  # let go above the bin: wait while it drops in
             return path, False
         else:
-            self._pick_and_place(path, task, color, cubes, retreat)
+            self._pick_and_place(path, task, color, cubes, retreat, horizon)
         # Plan on through the cubes still to do, so that the chunk (and a chunk computed
         # while this one executes) never runs out into a hold that a replan would not repeat.
         # Each later pick sees the cubes where they will be by then (the ones before it at
@@ -197,17 +198,12 @@ class ScriptedExpert:
         # choose another yaw and disagree with the chunk already queued.
         future = {**cubes, color: np.r_[goal, cube[3:]]}  # colour -> (7,)
         for i, c in enumerate(pending):
-            self._pick_and_place(path, task, c, future, retreat=i == len(pending) - 1)
-            future[c] = np.r_[self._goal(task, c, future)[0], future[c][3:]]
-        if not self._covers_chunk(path):
+            self._pick_and_place(path, task, c, future, i == len(pending) - 1, horizon)
+            future[c] = np.r_[release_goal(task, c, future)[0], future[c][3:]]
+        if not covers(path, horizon):
             tcp, _ = self.ik.forward(path.q)
             self._back_off(path, tcp)
         return path, False
-
-    def _covers_chunk(self, path: JointPath) -> bool:
-        """The path is longer than the horizon (a chunk, or a chunk past the queued actions):
-        planning further would not change the chunk."""
-        return path.duration_s * CONTROL_HZ > self._horizon
 
     def _pick_and_place(
         self,
@@ -216,20 +212,22 @@ class ScriptedExpert:
         color: str,
         cubes: dict[str, np.ndarray],
         retreat: bool,
+        horizon: int,
     ) -> None:
         """Pick cube `color` from where the path ends, then place it, predicting the grasp
-        (`retreat`: rise after the release); stops early once the path covers a chunk."""
-        if self._covers_chunk(path):
+        (`retreat`: rise after the release); stops early once the path is longer than
+        `horizon` [ticks]."""
+        if covers(path, horizon):
             return
         cube = cubes[color]
         tcp, _ = self.ik.forward(path.q)
         others = tuple(p[:3] for c, p in cubes.items() if c != color)
         self._pick(path, cube, tcp, others)
-        if self._covers_chunk(path):
+        if covers(path, horizon):
             return
         tcp, R = self.ik.forward(path.q)
         in_hand = np.r_[tcp + R @ GRASP_IN_TCP, cube[3:]]  # (7,) where the grasp holds it
-        goal, goal_yaw = self._goal(task, color, cubes)
+        goal, goal_yaw = release_goal(task, color, cubes)
         self._place(path, goal, goal_yaw, in_hand, tcp, R, retreat)
 
     # ---- planning: the phases ----------------------------------------------------------------
@@ -251,7 +249,7 @@ class ScriptedExpert:
     def _back_off(self, path: JointPath, tcp: np.ndarray) -> None:
         """Open the jaws (from where they are) and rise to the carry height."""
         cfg = self.config
-        if tcp[2] < cfg.carry_height - 0.01:
+        if tcp[2] < cfg.carry_height - cfg.carry_slack:
             self._open(path)
             self._move_to(path, tcp + [0, 0, cfg.carry_height - tcp[2]], None)
 
@@ -269,7 +267,7 @@ class ScriptedExpert:
         """Above the cube, straight down, close (from the measured jaw). The lift is
         `_place`'s, the same one a replan with the cube in the hand makes."""
         cfg = self.config
-        yaw = self._grasp_yaw(cube[:3], _yaw(cube[3:]), others)
+        yaw = grasp_yaw(cube[:3], quat_yaw(cube[3:]), others)
         quat = fingers_down_quat(yaw)
         x_axis = np.array([np.cos(yaw), np.sin(yaw), 0.0])
         # TCP such that the cube centre lands at GRASP_IN_TCP: TCP = c - R @ g.
@@ -309,13 +307,13 @@ class ScriptedExpert:
         path.q = self._with_grip(path.q, GRIP_CLOSED)  # keep squeezing while carrying
         # Keep the cube where it is in the hand: the cube offset in the TCP frame.
         off_tcp = R.T @ (cube[:3] - tcp)  # (3,)
-        cube_yaw = _yaw(cube[3:])
+        cube_yaw = quat_yaw(cube[3:])
         tcp_yaw = np.arctan2(R[1, 0], R[0, 0])
         rel = cube_yaw - tcp_yaw  # cube yaw in the hand
         want = goal_yaw - rel if goal_yaw is not None else tcp_yaw
-        yaw = self._grasp_yaw(goal, want)
+        yaw = grasp_yaw(goal, want)
         quat = fingers_down_quat(yaw)
-        R_goal = _rot_down(yaw)
+        R_goal = rot_down(yaw)
         tcp_goal = goal - R_goal @ off_tcp
         carry = tcp_goal.copy()
         carry[2] = max(cfg.carry_height, tcp_goal[2] + 0.02)
@@ -335,49 +333,7 @@ class ScriptedExpert:
         path.q = self._with_grip(path.q, GRIP_STALL)  # open from where the jaw stalled
         self._release(path, tcp_goal, retreat)
 
-    def _goal(
-        self, task: Task, color: str, cubes: dict[str, np.ndarray]
-    ) -> tuple[np.ndarray, float | None]:
-        """Where to release cube `color`: its centre [m], and the yaw to align it with [rad]."""
-        if isinstance(task, PickPlace):
-            return np.array([*BIN_POS, BIN_WALL_HEIGHT + CUBE_HALF + 0.02]), None
-        if isinstance(task, Stack):
-            b = cubes[task.bottom]
-            return b[:3] + [0, 0, 2 * CUBE_HALF + 0.003], _yaw(b[3:])
-        if isinstance(task, Sort):
-            zone = np.asarray(ZONE_POS[color])
-            # Aim a little inside the zone towards the base: the far zone is at the edge of
-            # the fingers-down workspace.
-            xy = zone - ZONE_INWARD * zone / np.linalg.norm(zone)
-            return np.array([*xy, CUBE_HALF + 0.004]), 0.0
-        raise TypeError(f"the scripted expert cannot do task {task.spec}")
-
     # ---- helpers -----------------------------------------------------------------------------
-    def _in_hand(self, tcp: np.ndarray, R: np.ndarray, cube_pos: np.ndarray) -> bool:
-        """The cube sits between the jaws, where a grasp puts it."""
-        return bool(np.linalg.norm(R.T @ (cube_pos - tcp) - GRASP_IN_TCP) < 0.015)
-
-    def _grasp_yaw(
-        self, pos: np.ndarray, cube_yaw: float, avoid: tuple[np.ndarray, ...] = ()
-    ) -> float:
-        """The jaw yaw [rad] in {cube_yaw + k pi/2}: close to the arm's natural yaw at `pos`,
-        with the open moving jaw kept clear of the bin walls and of the points in `avoid`."""
-        natural = np.arctan2(pos[1], pos[0]) + np.pi / 2
-        best, best_cost = natural, np.inf
-        for k in range(-3, 4):
-            yaw = cube_yaw + k * np.pi / 2
-            turn = abs(_wrap(yaw - natural))
-            if turn > 0.75 * np.pi:  # beyond what the wrist roll does comfortably
-                continue
-            x_axis = np.array([np.cos(yaw), np.sin(yaw), 0.0])
-            jaw_tip = pos[:2] - MOVING_JAW_REACH * x_axis[:2]  # the open moving jaw
-            cost = turn + 4.0 * _bin_wall_overlap(jaw_tip)
-            for p in avoid:
-                cost += 4.0 * max(0.0, 0.035 - float(np.linalg.norm(jaw_tip - p[:2]))) / 0.035
-            if cost < best_cost:
-                best, best_cost = yaw, cost
-        return float(best)
-
     def _with_grip(self, q: np.ndarray, grip: float) -> np.ndarray:
         out = q.copy()
         out[5] = so100_to_sim(np.r_[np.zeros(5), grip])[5]
@@ -388,11 +344,11 @@ class ScriptedExpert:
         with the roll set for the wanted yaw, then with the wrist allowed to tilt."""
         tol = self.config.pos_tol
         r = self.ik.solve(q0, pos, quat, orientation_cost=0.5)
-        if quat is None or (r.pos_err < tol and r.rot_err < 0.05):
+        if quat is None or (r.pos_err < tol and r.rot_err < self.config.ik_rot_tol):
             return r.q
         R = np.empty(9)
         mujoco.mju_quat2Mat(R, quat)
-        roll = _wrap(np.arctan2(R[3], R[0]) - np.arctan2(pos[1], pos[0]) - np.pi / 2)
+        roll = wrap(np.arctan2(R[3], R[0]) - np.arctan2(pos[1], pos[0]) - np.pi / 2)
         best = r
         seeds = (roll, -roll) if r.rot_err > 0.3 else ()  # the yaw is off: a stuck wrist roll
         for seed_roll in seeds:
@@ -402,7 +358,7 @@ class ScriptedExpert:
             r = self.ik.solve(q_seed, pos, quat, orientation_cost=0.5)
             if r.pos_err + 0.05 * r.rot_err < best.pos_err + 0.05 * best.rot_err:
                 best = r
-            if r.pos_err < tol and r.rot_err < 0.05:
+            if r.pos_err < tol and r.rot_err < self.config.ik_rot_tol:
                 return r.q
         r = self.ik.solve(best.q, pos, quat, orientation_cost=0.05)  # let the wrist tilt
         return r.q if r.pos_err < best.pos_err else best.q
@@ -437,36 +393,10 @@ class ScriptedExpert:
         self._move_to(path, pos, quat, grip=grip)
 
 
-def _wrap(a: float) -> float:
-    """Angle [rad] wrapped to [-pi, pi)."""
-    return float((a + np.pi) % (2 * np.pi) - np.pi)
-
-
-def _bin_wall_overlap(xy: np.ndarray) -> float:
-    """1 when `xy` [m] lies on (or within 1.5 cm of) a bin wall, 0 well clear of them."""
-    d = np.abs(np.asarray(xy) - np.asarray(BIN_POS))  # (2,)
-    outer = BIN_INNER_HALF + 0.008 + 0.015
-    if np.all(d < outer) and np.max(d) > BIN_INNER_HALF - 0.015:
-        return 1.0
-    return 0.0
-
-
-def _in_bin(xy: np.ndarray) -> bool:
-    """`xy` [m] lies within the bin's walls."""
-    return bool(np.all(np.abs(np.asarray(xy) - np.asarray(BIN_POS)) < BIN_INNER_HALF))
-
-
-def _yaw(quat: np.ndarray) -> float:
-    """Yaw [rad] about world z of a wxyz quaternion."""
-    w, x, y, z = quat
-    return float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
-
-
-def _rot_down(yaw: float) -> np.ndarray:
-    """(3, 3) rotation of `fingers_down_quat(yaw)`."""
-    R = np.empty(9)
-    mujoco.mju_quat2Mat(R, fingers_down_quat(yaw))
-    return R.reshape(3, 3)
+def covers(path: JointPath, horizon: int) -> bool:
+    """The path is longer than `horizon` [ticks] (a chunk, or a chunk past the queued
+    actions): planning further would not change the chunk."""
+    return path.duration_s * CONTROL_HZ > horizon
 
 
 __all__ = ["ExpertConfig", "ScriptedExpert"]

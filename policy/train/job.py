@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Final
 
 from policy.features import IMAGE_PREFIX
+from policy.net import hub_offline
 from policy.smolvla.checkpoint import (
     BASE_CAMERA_ALIASES,
     check_features,
@@ -156,7 +157,7 @@ class FinetuneJob:
             raise FinetuneError(f"{self.merged_root} exists; choose a new --out dir")
         rename: dict[str, str] = {}
         if is_hub_id(req.policy):
-            if os.environ.get("HF_HUB_OFFLINE", "0") not in ("0", "", "false"):
+            if hub_offline():
                 raise FinetuneError(
                     f"base {req.policy!r} is on the Hugging Face hub, but HF_HUB_OFFLINE is set; "
                     "use 'tiny' or a local checkpoint"

@@ -1,7 +1,7 @@
 """The finetune panel: pick datasets and a base, train in the background, watch progress,
 then hot-swap the new checkpoint into the running app and see a quick success rate.
 
-Self-contained: `FinetunePanel(server, runtime, data_dir, notify, policies_changed_cb)`.
+Self-contained: `FinetunePanel(server, runtime, data_dir, notify, gate, inference)`.
 Training is a `policy.train.job.FinetuneJob` (a `lerobot-train` subprocess), polled at 2 Hz on
 a daemon thread; loading a policy and the quick evaluation run on their own threads, so no
 GUI callback blocks. The browser only sends dropdown choices and checkbox states, never a
@@ -12,7 +12,6 @@ text)` and to the log.
 from __future__ import annotations
 
 import logging
-import os
 import threading
 import time
 from collections.abc import Callable
@@ -26,7 +25,9 @@ import viser.uplot
 from app.classroom.gate import Gate
 from app.classroom.roles import Right
 from app.runtime.catalog import RUNS_DIR, find_checkpoints, policy_choices, quick_eval
+from app.runtime.policies import load_policy
 from app.runtime.policy_runtime import PolicyRuntime
+from policy.net import hub_offline
 
 if TYPE_CHECKING:
     from policy.train.job import FinetuneJob, FinetuneProgress
@@ -40,7 +41,7 @@ POLL_S: Final = 0.5  # [s] between progress refreshes
 
 def hub_online() -> bool:
     """True unless HF_HUB_OFFLINE is set (no network probe: the classroom is offline)."""
-    return os.environ.get("HF_HUB_OFFLINE", "0").lower() in ("0", "", "false")
+    return not hub_offline()
 
 
 class FinetunePanel:
@@ -52,14 +53,17 @@ class FinetunePanel:
         runtime: PolicyRuntime,
         data_dir: str | Path,
         notify: Callable[[str, str], None],
-        policies_changed_cb: Callable[[], None] | None = None,
         gate: Gate | None = None,
+        inference: str = "fast",
     ) -> None:
-        """`notify(level, text)` with level info | warning | error; `policies_changed_cb()` is
-        called (from a worker thread) when a new checkpoint joins the policy list."""
+        """`notify(level, text)` with level info | warning | error. `inference`: the SmolVLA
+        path the app serves (`app.runtime.policies.load_policy`), used by "Use this policy" and
+        Quick evaluation. The lists refresh themselves when a run finishes; call `refresh()`
+        when datasets change elsewhere."""
         self.server, self.runtime, self.data_dir = server, runtime, Path(data_dir)
         self.gate = gate or Gate.open(server)  # finetunes and policy swaps: teacher only
-        self._notify, self._changed = notify, policies_changed_cb or (lambda: None)
+        self._notify, self.inference = notify, inference
+        self._refresh_lock = threading.Lock()  # the button, the record panel and a finished run
         self.job: FinetuneJob | None = None
         self._task_text = ""  # the instruction of the last finetune's first dataset
         self._ds_boxes: dict[str, viser.GuiCheckboxHandle] = {}
@@ -115,7 +119,11 @@ class FinetunePanel:
         )
 
     def refresh(self, select: str | None = None) -> None:
-        """Re-read the datasets, bases and policies under the data dir."""
+        """Re-read the datasets, bases and policies under the data dir (any thread)."""
+        with self._refresh_lock:
+            self._refresh(select)
+
+    def _refresh(self, select: str | None) -> None:
         from policy.data.store import list_datasets
 
         ticked = {name: box.value for name, box in self._ds_boxes.items()}
@@ -197,7 +205,6 @@ class FinetunePanel:
         if p.state == "done":
             label = f"checkpoint: {job.request.out_dir.relative_to(self.data_dir)}"
             self.refresh(select=label)
-            self._changed()
             self._notify("info", f"Finetune done: {label}; running a quick evaluation")
             self._background(self._eval, label)
         elif p.state == "cancelled":
@@ -243,9 +250,7 @@ class FinetunePanel:
         return spec
 
     def _use(self, label: str) -> None:
-        from policy.smolvla.backend import load_policy_spec
-
-        policy = load_policy_spec(self._spec(label), self.runtime.model)
+        policy = load_policy(self._spec(label), self.runtime.model, inference=self.inference)
         self.runtime.swap_policy(policy)
         self._notify("info", f"Now running {label}")
 
@@ -261,7 +266,7 @@ class FinetunePanel:
             )
 
         try:
-            r = quick_eval(spec, text, n, on_episode=step)
+            r = quick_eval(spec, text, n, on_episode=step, inference=self.inference)
         except Exception as e:
             self.eval_result.content = f"evaluation of {label} failed: {e}"
             raise

@@ -98,79 +98,95 @@ class PolicyPanel:
 
     # ---- GUI -----------------------------------------------------------------------------------
     def _build(self) -> None:
+        with self.server.gui.add_folder("Instruction"):
+            self._build_instruction()
+            self._build_queue_views()
+        with self.server.gui.add_folder("Async inference", expand_by_default=False):
+            self._build_async_settings()
+        self._build_paths()
+
+    def _build_instruction(self) -> None:
+        """The instruction box with Run (Enter submits the form too), Stop, the message line."""
+        gui, gate = self.server.gui, self.gate
+        with gui.add_form(None) as form:
+            self.text = gui.add_text("Instruction", "put the red cube in the bin")
+            self.run_button = gui.add_button("Run", hint="Enter also runs")
+        gate.value(self.text, Right.DRIVE, lambda _: None)
+
+        def run_clicked(event: viser.GuiEvent) -> None:
+            self._submit(event.client_id)
+            form.submit()  # clears the browsers' "edited" marks; ignored below
+
+        self.run_button.on_click(gate.on(Right.DRIVE, run_clicked))
+
+        form.on_submit(
+            gate.on(Right.DRIVE, lambda e: e.client_id is None or self._submit(e.client_id))
+        )
+        self.stop_button = gui.add_button("Stop", color="red", hint="Drop the queue; hold")
+        self.stop_button.on_click(gate.on(Right.DRIVE, lambda _: self.runtime.stop()))
+        self.message = gui.add_markdown("")
+
+    def _build_queue_views(self) -> None:
+        """The queue gauge, the counters and the queue / latency plot."""
         gui = self.server.gui
-        with gui.add_folder("Instruction"):
-            with gui.add_form(None) as form:
-                self.text = gui.add_text("Instruction", "put the red cube in the bin")
-                self.run_button = gui.add_button("Run", hint="Enter also runs")
-            gate = self.gate
-            gate.value(self.text, Right.DRIVE, lambda _: None)
+        self.gauge = gui.add_html(gauge_html(0, self.runtime.policy.chunk_size, 0.7, "idle"))
+        self.counters = gui.add_markdown("")
+        self.plot = gui.add_uplot(
+            data=(np.zeros(2), np.zeros(2), np.zeros(2)),
+            series=(
+                viser.uplot.Series(label="time [s]"),
+                viser.uplot.Series(label="queue [actions]", stroke="#e8641a", width=2),
+                viser.uplot.Series(label="latency [ms]", stroke="#1e78dc", width=2, scale="ms"),
+            ),
+            scales={
+                "x": viser.uplot.Scale(time=False, auto=True),
+                "y": viser.uplot.Scale(auto=True),
+                "ms": viser.uplot.Scale(auto=True),
+            },
+            title="queue and inference latency",
+            aspect=2.0,
+        )
 
-            def run_clicked(event: viser.GuiEvent) -> None:
-                self._submit(event.client_id)
-                form.submit()  # clears the browsers' "edited" marks; ignored below
+    def _build_async_settings(self) -> None:
+        """Threshold g, the aggregate function and the added latency [s]."""
+        gui, gate = self.server.gui, self.gate
+        cfg = self.runtime.controller.config
+        self.g_slider = gui.add_slider(
+            "threshold g",
+            min=0.0,
+            max=1.0,
+            step=0.05,
+            initial_value=cfg.threshold,
+            hint="Request the next chunk when queue / chunk <= g; 0 = synchronous",
+        )
+        gate.value(
+            self.g_slider,
+            Right.DRIVE,
+            lambda e: self.runtime.controller.set_threshold(e.target.value),
+        )
+        self.agg = gui.add_dropdown(
+            "aggregate",
+            options=tuple(AGGREGATE_FUNCTIONS),
+            initial_value=cfg.aggregate,
+            hint="How overlapping chunks are merged",
+        )
+        gate.value(
+            self.agg,
+            Right.DRIVE,
+            lambda e: self.runtime.controller.set_aggregate(e.target.value),
+        )
+        self.latency = gui.add_slider(
+            "added latency [s]",
+            min=0.0,
+            max=2.0,
+            step=0.1,
+            initial_value=0.0,
+            hint="Extra compute time per chunk, to see what slow inference does",
+        )
+        gate.value(self.latency, Right.DRIVE, lambda e: self.runtime.set_latency(e.target.value))
 
-            self.run_button.on_click(gate.on(Right.DRIVE, run_clicked))
-            form.on_submit(
-                gate.on(Right.DRIVE, lambda e: e.client_id is None or self._submit(e.client_id))
-            )
-            self.stop_button = gui.add_button("Stop", color="red", hint="Drop the queue; hold")
-            self.stop_button.on_click(gate.on(Right.DRIVE, lambda _: self.runtime.stop()))
-            self.message = gui.add_markdown("")
-            self.gauge = gui.add_html(gauge_html(0, self.runtime.policy.chunk_size, 0.7, "idle"))
-            self.counters = gui.add_markdown("")
-            self.plot = gui.add_uplot(
-                data=(np.zeros(2), np.zeros(2), np.zeros(2)),
-                series=(
-                    viser.uplot.Series(label="time [s]"),
-                    viser.uplot.Series(label="queue [actions]", stroke="#e8641a", width=2),
-                    viser.uplot.Series(label="latency [ms]", stroke="#1e78dc", width=2, scale="ms"),
-                ),
-                scales={
-                    "x": viser.uplot.Scale(time=False, auto=True),
-                    "y": viser.uplot.Scale(auto=True),
-                    "ms": viser.uplot.Scale(auto=True),
-                },
-                title="queue and inference latency",
-                aspect=2.0,
-            )
-        with gui.add_folder("Async inference", expand_by_default=False):
-            cfg = self.runtime.controller.config
-            self.g_slider = gui.add_slider(
-                "threshold g",
-                min=0.0,
-                max=1.0,
-                step=0.05,
-                initial_value=cfg.threshold,
-                hint="Request the next chunk when queue / chunk <= g; 0 = synchronous",
-            )
-            gate.value(
-                self.g_slider,
-                Right.DRIVE,
-                lambda e: self.runtime.controller.set_threshold(e.target.value),
-            )
-            self.agg = gui.add_dropdown(
-                "aggregate",
-                options=tuple(AGGREGATE_FUNCTIONS),
-                initial_value=cfg.aggregate,
-                hint="How overlapping chunks are merged",
-            )
-            gate.value(
-                self.agg,
-                Right.DRIVE,
-                lambda e: self.runtime.controller.set_aggregate(e.target.value),
-            )
-            self.latency = gui.add_slider(
-                "added latency [s]",
-                min=0.0,
-                max=2.0,
-                step=0.1,
-                initial_value=0.0,
-                hint="Extra compute time per chunk, to see what slow inference does",
-            )
-            gate.value(
-                self.latency, Right.DRIVE, lambda e: self.runtime.set_latency(e.target.value)
-            )
+    def _build_paths(self) -> None:
+        """The planned path ahead of the gripper and the executed trail, in the 3D scene."""
         scene = self.server.scene
         empty = np.zeros((1, 2, 3), dtype=np.float32)
         self.path = scene.add_line_segments(

@@ -50,7 +50,7 @@ class RecordPanel:
         recorder: Recorder,
         meshes: list[BodyMesh],
         last_instruction: Callable[[], str],
-        on_start: Callable[[], None],
+        on_datasets_changed: Callable[[], None],
         notify: Callable[[str, str], None],
         rate_hz: float = 4.0,
         gate: Gate | None = None,
@@ -59,7 +59,8 @@ class RecordPanel:
         self.server, self.recorder = server, recorder
         self.gate = gate or Gate.open(server)
         self.meshes = meshes
-        self._last_instruction, self._on_start, self._notify = last_instruction, on_start, notify
+        self._last_instruction, self._notify = last_instruction, notify
+        self._datasets_changed = on_datasets_changed  # a save or a trash: other lists follow
         self.ghost = GhostReplay(server, recorder.model, meshes)
         self.exported: Path | None = None
         self._seen_instruction = ""
@@ -121,7 +122,6 @@ class RecordPanel:
     def start(self) -> None:
         self.ghost.stop()
         self.recorder.start(self.task.value)
-        self._on_start()
         self.message.content = f"**Recording:** {self.recorder.task}"
 
     def stop(self) -> None:
@@ -179,6 +179,7 @@ class RecordPanel:
             raise DatasetNameError("pick a dataset to delete")
         dest = trash_dataset(self.recorder.data_dir, name)
         self.refresh_datasets()
+        self._datasets_changed()
         self._say("info", f"Dataset `{name}` moved to `{dest}`.")
 
     def _dataset_names(self) -> tuple[str, ...]:
@@ -227,3 +228,4 @@ class RecordPanel:
                         f"`{job.dataset}` in {t.total_s:.1f} s",
                     )
                 self.refresh_datasets()
+                self._datasets_changed()

@@ -119,9 +119,8 @@ class FastSwitch:
         ms), ..." (`short`: "vision 2, KV fill 1, denoise step 2"); "" when the preset pins its
         threads or the fast path does not serve."""
         handle = self.handle
-        fast = None if handle is None else handle.fast
-        choosers = getattr(fast, "thread_choosers", None) if self.state == "fast" else None
-        return ", ".join(c.short() if short else c.summary() for c in choosers or ())
+        choosers = handle.thread_choosers if handle is not None and self.state == "fast" else ()
+        return ", ".join(c.short() if short else c.summary() for c in choosers)
 
     def reset(self) -> None:
         """Forget lerobot's per-episode queues of the fast copy too."""
@@ -141,9 +140,10 @@ class FastSwitch:
                 return
             with self._lock:
                 batch = self._make_batch()
-            handle.warm_up(batch)  # the first chunk on the fast copy (oneDNN set-up)
+            with torch.inference_mode():  # the first chunk on the fast copy (oneDNN set-up)
+                handle.fast.predict_action_chunk(dict(batch))
             self._check(handle, batch)
-            for chooser in getattr(handle.fast, "thread_choosers", ()):
+            for chooser in handle.thread_choosers:
                 chooser.reset()  # warm-up times include set-up and the stock check's contention
         except Exception as e:  # noqa: BLE001 - reported (warning, log, status); stock serves
             log.exception("smolvla fast path %s failed; stock serves", self.preset.name)
