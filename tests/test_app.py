@@ -3,17 +3,23 @@
 from __future__ import annotations
 
 import os
+import signal
 import socket
 import subprocess
 import sys
 import time
 import urllib.request
+from pathlib import Path
 
 import numpy as np
 
 from app.cli.serve import _port_busy
-from app.ui.playground import Playground, ServeConfig
+from app.ui.playground import Playground
+from tests.browser import wait_until as _wait
+from tests.support.child_output import lines_until
 from tests.support.headless_client import HeadlessClients
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _get(url: str) -> str:
@@ -32,15 +38,13 @@ def test_sim_keeps_ticking_while_clients_are_connected(playground: Playground) -
     clients = HeadlessClients(playground.port, n=2)
     try:
         assert clients.wait_first_frames(), [s.errors for s in clients.stats]
-        before = playground.sim.stats()
-        t_before = playground.sim.latest().time
-        time.sleep(2.0)
-        after = playground.sim.stats()
-        assert after.ticks > before.ticks + 10, "the control tick stopped"
+        ticks, t_before = playground.sim.stats().ticks, playground.sim.latest().time
+        _wait(lambda: playground.sim.stats().ticks > ticks + 30, 30, "30 more control ticks")
         assert playground.sim.latest().time > t_before, "sim time did not advance"
+        _wait(lambda: all(s.frames > 10 for s in clients.stats), 30, "10 frames per browser")
         assert len(playground.server.get_clients()) == 2
         assert "browsers** 2" in playground.status_text()
-        assert all(s.frames > 10 and not s.errors for s in clients.stats), clients.stats
+        assert not any(s.errors for s in clients.stats), clients.stats
     finally:
         clients.close()
 
@@ -60,16 +64,37 @@ def test_commanded_joint_reaches_the_streamed_pose(playground: Playground) -> No
 
 
 def test_busy_port_moves_to_the_next_one_and_says_so(tmp_path) -> None:
+    """`serve --port P` with P taken: the terminal says which port it serves on instead, and
+    the page is there."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         s.listen()
         port = s.getsockname()[1]
         assert _port_busy("127.0.0.1", port)
-        app = Playground(ServeConfig(port=port, data_dir=tmp_path))
+        serve = ["serve", "--port", str(port), "--data-dir", str(tmp_path / "data")]
+        child = subprocess.Popen(
+            [sys.executable, "-m", "app.cli.main", *serve],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL,
+            text=True,
+            cwd=ROOT,
+        )
         try:
-            assert app.port != port
+            lines = lines_until(child, "SmolVLA Playground at ", timeout_s=120)
+            moved = [line for line in lines if "is busy" in line]
+            assert len(moved) == 1, lines
+            served = int(lines[-1].split("http://localhost:")[1].split()[0])
+            assert served != port
+            assert moved[0] == f"port {port} is busy; serving on port {served} instead"
+            assert "<html" in _get(f"http://127.0.0.1:{served}/").lower()
         finally:
-            app.server.stop()
+            child.send_signal(signal.SIGINT)  # Ctrl-C
+            try:
+                rc = child.wait(timeout=60)
+            finally:
+                child.kill()
+    assert rc == 0  # Ctrl-C stops it cleanly
+    assert not _port_busy("127.0.0.1", port)  # positive control: a free port is not busy
 
 
 def test_missing_opengl_gets_a_clear_message() -> None:

@@ -274,8 +274,9 @@ def test_a_chunk_for_another_instruction_is_an_error() -> None:
     assert "'something else'" in (s.error_line or "")
 
 
-def wait_for(c: AsyncController, arm: Arm, cond, timeout_s: float = 5.0) -> list[int]:
-    """Tick (1 ms apart) until `cond(status)`; the action steps executed meanwhile."""
+def wait_for(c: AsyncController, arm: Arm, cond, timeout_s: float = 60.0) -> list[int]:
+    """Tick (1 ms apart) until `cond(status)`; the action steps executed meanwhile.
+    `timeout_s` [s] only bounds a failure (2 shared cores can be slow)."""
     executed: list[int] = []
     deadline = time.perf_counter() + timeout_s
     while not cond(c.status()):
@@ -286,30 +287,59 @@ def wait_for(c: AsyncController, arm: Arm, cond, timeout_s: float = 5.0) -> list
 
 # ---- the live worker -------------------------------------------------------------------------
 def test_thread_worker_round_trip_with_wall_clock_latency() -> None:
+    """The latency shown is the wall time from request to answer: at least the policy's 30 ms,
+    and, one request being in flight at a time, the latencies add up to no more than the run."""
     arm, policy = Arm(), RampPolicy(chunk_size=20)
     with ThreadWorker(LatencyPolicy(policy, 0.03)) as worker:
         c = AsyncController(worker, 20, AsyncConfig(0.7))
+        t0 = time.perf_counter()
         c.start("pick")
         executed = wait_for(c, arm, lambda s: s.chunks_received >= 5)
         s = c.status()
+        run_s = time.perf_counter() - t0  # [s]
     assert executed == list(range(len(executed)))
-    assert s.latency_mean_s >= 0.03 and s.latency_p95_s < 0.5
+    assert s.latency_mean_s >= 0.03 and s.latency_p95_s >= 0.03
+    assert s.latency_mean_s * s.chunks_received <= run_s, (s, run_s)
     assert s.startup_ticks > 0
 
 
-def test_control_ticks_stay_fast_while_the_policy_computes() -> None:
-    policy = RampPolicy()
-    with ThreadWorker(LatencyPolicy(policy, 0.2)) as worker:
+class HeldPolicy(RampPolicy):
+    """`infer` blocks until `release` is set (at most `hold_s` [s]); `computing` is set when
+    it starts, `returned` when it has answered."""
+
+    def __init__(self, hold_s: float) -> None:
+        super().__init__()
+        self.hold_s = hold_s
+        self.computing, self.release, self.returned = (threading.Event() for _ in range(3))
+
+    def infer(self, obs: Observation) -> ActionChunk:
+        self.computing.set()
+        self.release.wait(self.hold_s)
+        chunk = super().infer(obs)
+        self.returned.set()
+        return chunk
+
+
+def test_control_ticks_run_while_the_policy_computes() -> None:
+    """A tick never waits for inference: 20 ticks run (holding the arm) while the threaded
+    policy is still inside `infer`, and its chunk executes once it answers."""
+    policy = HeldPolicy(hold_s=120.0)  # a tick that waited would return only after this
+    with ThreadWorker(policy) as worker:
         c = AsyncController(worker, 50, AsyncConfig(0.7))
         c.start("pick")
-        arm, worst = Arm(), 0.0
-        for _ in range(20):
-            t0 = time.perf_counter()
-            arm.run(c, 1)
-            worst = max(worst, time.perf_counter() - t0)
-            time.sleep(0.005)
-        assert worker.busy
-    assert worst < 0.02  # [s]: a tick never waits for inference
+        arm = Arm()
+        assert arm.run(c, 1) == []  # tick 0 asks for the first chunk
+        assert policy.computing.wait(timeout=60)
+        assert arm.run(c, 20) == []  # held: nothing to execute yet
+        assert not policy.returned.is_set() and worker.busy and c.status().in_flight
+        policy.release.set()
+        assert wait_for(c, arm, lambda s: s.actions_executed >= 5)[:5] == list(range(5))
+    # positive control: the inline worker computes inside the tick, so its tick does wait
+    inline_policy = HeldPolicy(hold_s=0.1)
+    c = AsyncController(InlineWorker(inline_policy, 0.0, FPS), 50, AsyncConfig(0.7))
+    c.start("pick")
+    Arm().run(c, 1)
+    assert inline_policy.returned.is_set()
 
 
 def test_commands_from_another_thread_keep_the_arm_on_a_line() -> None:
@@ -337,8 +367,8 @@ def test_commands_from_another_thread_keep_the_arm_on_a_line() -> None:
 
         thread = threading.Thread(target=gui)
         thread.start()
-        targets = []
-        for _ in range(600):
+        targets, deadline = [], time.perf_counter() + 60.0  # [s] bounds a failure only
+        while len(targets) < 200 and time.perf_counter() < deadline:
             action = c.step(arm.tick, arm.observe)
             if action is not None:
                 targets.append(action)
@@ -348,7 +378,7 @@ def test_commands_from_another_thread_keep_the_arm_on_a_line() -> None:
         stop.set()
         thread.join()
     assert not errors
-    assert len(targets) > 200 and c.status().errors == 0
+    assert len(targets) == 200 and c.status().errors == 0, (arm.tick, c.status())
     np.testing.assert_allclose(np.diff(targets, axis=0), np.tile(STEP, (len(targets) - 1, 1)))
 
 

@@ -7,14 +7,15 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+from policy.data.journal import EpisodeJournal
 from policy.data.store import list_datasets, recover_dataset, trash_dataset
 from policy.data.writer import (
     DatasetNameError,
@@ -23,6 +24,7 @@ from policy.data.writer import (
 )
 from policy.features import ACTION, FPS, IMAGE_SIZE, ROBOT_TYPE, STATE, dataset_features
 from scenes.env import TabletopEnv
+from tests.support.child_output import lines_until
 
 ROOT = Path(__file__).resolve().parents[1]
 TICKS = 12  # control ticks per test episode
@@ -142,30 +144,32 @@ def test_bad_frame_refused_before_writing(tmp_path: Path) -> None:
 def test_sigkill_keeps_saved_episodes(tmp_path: Path, mode: str) -> None:
     env = {**os.environ, "PYTHONPATH": str(ROOT), "HF_HUB_OFFLINE": "1"}
     env.setdefault("MUJOCO_GL", "egl")
-    child = subprocess.Popen(
-        [sys.executable, str(ROOT / "tests" / "_dataset_child.py"), str(tmp_path), mode],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env=env,
-        cwd=ROOT,
-    )
-    lines = []
-    assert child.stdout is not None
-    for line in child.stdout:
-        lines.append(line.strip())
-        if line.startswith("rendering 2"):
-            break
-    if mode == "mid_frames":
-        time.sleep(2.0)  # [s] well inside rendering 90 frames
-        child.send_signal(signal.SIGKILL)
-    rc = child.wait(timeout=120)
-    lines += child.stdout.read().split()
-    assert rc == -signal.SIGKILL, child.stderr.read() if child.stderr else ""
-    assert "saved 2" not in " ".join(lines)
+    with tempfile.TemporaryFile("w+") as err:  # a file: lerobot's logs cannot fill a pipe
+        child = subprocess.Popen(
+            [sys.executable, str(ROOT / "tests" / "_dataset_child.py"), str(tmp_path), mode],
+            stdout=subprocess.PIPE,
+            stderr=err,
+            text=True,
+            env=env,
+            cwd=ROOT,
+        )
+        try:
+            marker = "rendered 45 of 90" if mode == "mid_frames" else "rendering 2"
+            lines = lines_until(child, marker, timeout_s=300)
+            if mode == "mid_frames":  # the child waits half-way through episode 2 for this
+                child.send_signal(signal.SIGKILL)
+            rc = child.wait(timeout=120)
+        finally:
+            child.kill()
+        assert child.stdout is not None
+        lines += child.stdout.read().splitlines()
+        err.seek(0)
+        assert rc == -signal.SIGKILL, err.read()
+    assert lines[:2] == ["saved 0", "saved 1"] and "saved 2" not in lines, lines
     info = json.loads((tmp_path / "crash" / "meta" / "info.json").read_text())
     if mode == "after_meta":  # lerobot had already counted the unfinished episode
         assert info["total_episodes"] == 3
+    assert EpisodeJournal(tmp_path / "crash").is_open  # killed inside the append
     assert recover_dataset(tmp_path, "crash")  # the killed append was journaled: undone
     ds = load(tmp_path, "crash")
     assert ds.num_episodes == 2 and len(ds) == 16

@@ -1,31 +1,40 @@
-"""The app while SmolVLA's fast path warms up: the control tick keeps its rate, the panel says
+"""The app while SmolVLA's fast path warms up: the control tick runs on, the panel says
 "warming up", and the fast path takes over without a restart."""
 
 from __future__ import annotations
 
 import threading
-import time
 from pathlib import Path
 
+import pytest
+
 from app.ui.playground import Playground, ServeConfig
+from policy.smolvla.fast import accelerate as sf
+from tests.browser import wait_until
 
 
 def test_warm_up_does_not_block_the_tick_and_shows_in_the_panel(
-    tmp_path: Path, held_fast_path: threading.Event
+    tmp_path: Path, held_fast_path: threading.Event, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    release = held_fast_path
+    release, entered = held_fast_path, threading.Event()
+    held = sf.accelerate  # the fixture's: waits for `release`
+
+    def entering(policy, preset):  # says when the warm-up thread has started building
+        entered.set()
+        return held(policy, preset)
+
+    monkeypatch.setattr(sf, "accelerate", entering)
     app = Playground(ServeConfig(port=0, data_dir=tmp_path / "data", policy="tiny"))
     app.start()
     try:
-        time.sleep(1.0)
-        s0, t0 = app.sim.stats(), time.perf_counter()
-        time.sleep(3.0)
-        rate = (app.sim.stats().ticks - s0.ticks) / (time.perf_counter() - t0)  # [Hz]
-        assert rate > 20.0, rate  # 30 Hz nominal, on 2 shared cores
+        switch = app.runtime.policy.fast
+        assert entered.wait(timeout=120), "the fast path's warm-up never started"
+        ticks = app.sim.stats().ticks
+        wait_until(lambda: app.sim.stats().ticks > ticks + 30, 60, "30 ticks during the warm-up")
+        assert switch.state == "warming" and not release.is_set()  # still warming meanwhile
         app.panel.refresh()
         assert "inference: stock (fast path warming up: fast)" in app.panel.counters.content
         release.set()
-        switch = app.runtime.policy.fast
         assert switch.wait(timeout=300), app.runtime.policy.speed_status()
         choosers = switch.handle.thread_choosers  # no chunk served yet: warm-up forgotten
         assert choosers and all(sum(c.calls.values()) == 0 for c in choosers)

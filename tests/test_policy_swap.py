@@ -16,6 +16,7 @@ from policy.runtime.controller import AsyncConfig
 from policy.smolvla.backend import SmolVLABackend
 from policy.smolvla.offline import build_random_pretrained
 from scenes.env import TabletopEnv
+from scenes.tasks import TaskSpec
 
 
 def test_hot_swap_runs_an_instruction_through_the_queue(tmp_path: Path) -> None:
@@ -62,6 +63,22 @@ def test_catalogue_lists_checkpoints_by_label(tmp_path: Path) -> None:
 
 
 def test_quick_eval_of_the_expert() -> None:
-    r = quick_eval("scripted", "put the red cube in the bin", episodes=1, seed=0)
-    assert r.episodes == 1 and r.task.startswith("pick_place")
-    assert r.success_rate in (0.0, 1.0)
+    """The scripted expert puts the red cube in the bin on seed 0 (the deterministic sim gives
+    the same episode every time), and the panel's numbers say so."""
+    seen: list[tuple[int, bool]] = []
+    r = quick_eval(
+        "scripted",
+        "put the red cube in the bin",
+        episodes=1,
+        seed=0,
+        on_episode=lambda i, ok: seen.append((i, ok)),
+    )
+    task = TaskSpec.parse(r.task).build()
+    assert r.task == "pick_place(red)" and r.episodes == 1 and seen == [(0, True)]
+    assert r.successes == 1 and r.success_rate == 1.0
+    assert 0.0 < r.mean_time_s < task.time_limit_s  # [s] sim time to success
+    # positive control: the success is the expert's doing, not the scene's start
+    env = TabletopEnv()
+    env.reset(0)
+    task.initialize_episode(env, np.random.default_rng(0))
+    assert not task.success(env)

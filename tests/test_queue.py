@@ -162,10 +162,23 @@ def reference_merge(
     return out
 
 
+def contiguous(ts: np.ndarray) -> bool:
+    """Timesteps with no gap and no repeat, in order (an empty queue has none)."""
+    return bool(np.all(np.diff(ts) == 1))
+
+
+def test_contiguous_sees_a_gap_a_repeat_and_disorder() -> None:
+    """Positive control for the check below: it fails on a queue that is not contiguous."""
+    assert contiguous(np.array([3, 4, 5])) and contiguous(np.array([7]))
+    for bad in ([3, 4, 6], [3, 3, 4], [4, 3]):
+        assert not contiguous(np.array(bad))
+
+
 @pytest.mark.parametrize("name", sorted(AGGREGATE_FUNCTIONS))
 def test_random_schedules_match_the_reference_and_stay_contiguous(name: str) -> None:
     rng = np.random.default_rng(0)
     q, ref, current = ActionQueue("pick", name), {}, 0
+    spans = 0  # checks where the queue held two or more steps (a gap could have shown)
     for _ in range(200):
         if rng.random() < 0.3:  # a chunk from an observation at or before `current`
             start = current - int(rng.integers(0, 8))
@@ -183,7 +196,9 @@ def test_random_schedules_match_the_reference_and_stay_contiguous(name: str) -> 
             assert t == min(ref) and np.allclose(a, ref.pop(t))
             current = t + 1
         ts, actions, _ = q.planned()
-        assert np.array_equal(ts, np.arange(ts[0], ts[0] + len(ts))) if len(ts) else True
+        assert contiguous(ts), ts
+        spans += len(ts) >= 2
         assert [int(t) for t in ts] == sorted(ref)
         assert np.allclose(actions, np.array([ref[t] for t in sorted(ref)]).reshape(-1, 6))
         q.check_invariant()
+    assert spans > 100  # of 200 steps: the contiguity check had queues to look at

@@ -17,9 +17,12 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from app.runtime.recorder import RecorderError
 from app.runtime.sim_thread import SetPaused
 from app.ui.playground import Playground
+from policy.data.journal import EpisodeJournal
 from policy.data.store import list_datasets
 from policy.data.writer import EmptyEpisodeError
 from policy.features import ACTION, FPS, IMAGE_SIZE, STATE, dataset_features
+from tests.browser import wait_until
+from tests.support.child_output import lines_until
 
 ROOT = Path(__file__).resolve().parents[1]
 FRAMES = 10  # control ticks per test episode (rendering is slow on 2 shared cores)
@@ -99,7 +102,7 @@ def test_bad_input_is_refused_and_nothing_saved_is_lost(playground: Playground) 
     with pytest.raises(RecorderError):
         rec.save("demos")  # nothing recorded yet
     app.sim.submit(SetPaused(True))  # no ticks: an episode of 0 frames
-    time.sleep(0.2)
+    wait_until(lambda: app.sim.stats().paused, 30, "the sim to pause")
     rec.start("empty")
     time.sleep(0.3)
     rec.stop()
@@ -121,6 +124,8 @@ def test_bad_input_is_refused_and_nothing_saved_is_lost(playground: Playground) 
 @pytest.mark.slow
 @pytest.mark.parametrize("mode", ["recording", "saving"])
 def test_sigkill_mid_episode_keeps_saved_episodes(tmp_path: Path, mode: str) -> None:
+    """The server is killed while episode 1 is recorded, or half-way through rendering it into
+    the dataset (the child stops there until it is killed): episode 0 is all there is."""
     env = {**os.environ, "PYTHONPATH": str(ROOT), "HF_HUB_OFFLINE": "1"}
     env.setdefault("MUJOCO_GL", "egl")
     child = subprocess.Popen(
@@ -131,18 +136,20 @@ def test_sigkill_mid_episode_keeps_saved_episodes(tmp_path: Path, mode: str) -> 
         env=env,
         cwd=ROOT,
     )
+    try:
+        marker = "recording 1" if mode == "recording" else "rendered 45 of 90"
+        lines = lines_until(child, marker, timeout_s=300)
+        child.send_signal(signal.SIGKILL)  # the child records on, or waits mid-episode
+        assert child.wait(timeout=60) == -signal.SIGKILL
+    finally:
+        child.kill()
     assert child.stdout is not None
-    lines = []
-    for line in child.stdout:
-        lines.append(line.strip())
-        if line.startswith(("recording 1", "saving 1")):
-            break
-    assert "saved 0" in lines, lines
-    time.sleep(2.0)  # [s] mid-recording, or well inside rendering 90 frames
-    child.send_signal(signal.SIGKILL)
-    assert child.wait(timeout=60) == -signal.SIGKILL
-    assert "saved 1" not in child.stdout.read()
+    lines += child.stdout.read().splitlines()
+    assert "saved 0" in lines and "saved 1" not in lines, lines
+    journal = EpisodeJournal(tmp_path / "crash")
+    assert journal.is_open == (mode == "saving")  # killed inside the append (or before it)
     (summary,) = list_datasets(tmp_path)  # recovers a half-done append first
+    assert not journal.is_open
     assert (summary.name, summary.episodes, summary.frames) == ("crash", 1, 10)
     ds = _load(tmp_path, "crash")
     assert ds.num_episodes == 1 and len(ds) == 10 and ds[9]["task"] == "task 0"

@@ -82,27 +82,66 @@ def test_a_stalled_browser_does_not_slow_the_others(playground: Playground) -> N
 
 
 def test_a_spectators_drag_moves_nothing(tmp_path) -> None:
-    """Roles on, teleop active: a watching browser's gizmo drag (start, updates, end) never
-    becomes a target, not even its drop pose."""
+    """Roles on, teleop active: a watching browser's gizmo drag (start, updates, end) reaches
+    the server, which tells that browser why and never makes it a target, not even its drop
+    pose. Positive control: once the same browser holds the seat, its next drag moves the arm."""
     from app.ui.playground import ServeConfig
 
     app = Playground(ServeConfig(port=0, data_dir=tmp_path / "data", teacher_passcode="4321"))
     app.start()
     try:
-        app.teleop_panel.take_over()  # teleop drives: any accepted target would move the arm
-        time.sleep(0.5)
-        pos, wxyz = app.teleop_panel.fk.pose(app.sim.latest().qpos)
+        panel, teleop = app.teleop_panel, app.teleop
+        panel.take_over()  # teleop drives: any accepted target would move the arm
+        ticks = teleop.ticks_run
+        _wait(lambda: teleop.ticks_run > ticks + 5, 30, "the teleop driver to hold the arm")
+        pos, wxyz = panel.fk.pose(app.sim.latest().qpos)
+        events: list[tuple[str, int | None, np.ndarray]] = []  # as the server received them
+
+        async def seen(event) -> None:
+            events.append((event.phase, event.client_id, np.array(event.target.position)))
+
+        panel.gizmo.on_update(seen)
+        told: list[tuple[int | None, str]] = []  # the notices the gate sends to browsers
+        tell = app.gate.tell
+
+        def spy(client_id: int | None, text: str, title: str = "Not allowed") -> None:
+            told.append((client_id, text))
+            tell(client_id, text, title)
+
+        app.gate.tell = spy  # type: ignore[method-assign]
         away = (float(pos[0]), float(pos[1]) + 0.05, float(pos[2]))
-        drag = GizmoDrag(
-            GIZMO, away, tuple(map(float, wxyz)), offset_s=0.0, drag_s=2.0, rate_hz=100.0
-        )  # the drop pose arrives 10 ms before the end, before the gizmo is put back
+        # drags of 2 s every 8 s; the drop pose arrives 10 ms before the end, before the
+        # refresh loop puts the gizmo back
+        w = tuple(map(float, wxyz))
+        drag = GizmoDrag(GIZMO, away, w, offset_s=0.0, drag_s=2.0, period_s=8.0, rate_hz=100.0)
         spectator = HeadlessClients(app.port, 1, plans=[ClientPlan(drag=drag)])
+
+        def moved() -> float:  # [m] of the TCP since the drag began
+            return float(np.linalg.norm(panel.fk.pose(app.sim.latest().qpos)[0] - pos))
+
+        def phases() -> list[str]:
+            return [phase for phase, _, _ in events]
+
         try:
-            assert spectator.wait_first_frames()
-            time.sleep(4.0)  # the drag, its end, and then some
+            _wait(lambda: "end" in phases(), 60, "the spectator's drag to reach the server")
+            ticks = teleop.ticks_run
+            _wait(lambda: teleop.ticks_run > ticks + 15, 30, "the ticks after the drop pose")
+            first = events[: phases().index("end") + 1]  # the first drag, start to end
+            (client,) = {c for _, c, _ in first}
+            updates = [p for phase, _, p in first if phase == "update"]
+            assert first[0][0] == "start" and len(updates) >= 20, phases()[:5]
+            assert max(np.linalg.norm(p - pos) for p in updates) > 0.02  # it dragged away
+            watching = "You are watching; nobody is driving. Press 'Request control' first."
+            assert (client, watching) in told, told
+            assert panel.drags == 0 and teleop.status().applied_seq == 0  # no target, ever
+            assert moved() < 0.005, moved()  # [m]
+            # positive control: the same browser with the seat; its next drag starts at 8 s
+            assert app.access.request_control(client)
+            _wait(lambda: panel.drags == 1, 60, "the driver's drag to start")
+            _wait(lambda: moved() > 0.01, 30, "the arm to follow the driver's drag")
+            assert teleop.status().applied_seq > 0
         finally:
             spectator.close()
-        moved = np.linalg.norm(app.teleop_panel.fk.pose(app.sim.latest().qpos)[0] - pos)
-        assert app.teleop_panel.drags == 0 and moved < 0.005, moved  # [m]
+        assert not spectator.stats[0].errors
     finally:
         app.stop()
