@@ -29,8 +29,8 @@ UNDERSTOOD = [
 
 REFUSED = [
     ("", "empty"),
-    ("   ?!  ", "empty"),
-    ("dance", "do not know"),
+    ("   ?!  ", "did not understand"),
+    ("dance", "did not understand"),
     ("put the purple cube in the bin", "no purple cube"),
     ("stack red on red", "on itself"),
     ("put the cube in the bin", "which cube"),
@@ -68,3 +68,24 @@ def test_spec_string_round_trip() -> None:
     spec = TaskSpec("stack", ("red", "blue"))
     assert TaskSpec.parse(str(spec)) == spec
     assert TaskSpec.parse(" stack( red , blue ) ") == spec
+
+
+@pytest.mark.parametrize("text", ["把红色方块放进箱子", "¿Pon el cubo rojo?", "1234 !!"])
+def test_text_with_no_english_words_is_not_understood_not_empty(text: str) -> None:
+    with pytest.raises(InstructionError) as e:
+        parse_instruction(text)
+    msg = str(e.value)
+    assert "did not understand" in msg and "in English" in msg and "empty" not in msg
+    assert text.strip()[:10] in msg  # echoed back (the UI escapes it)
+    assert "put the red cube in the bin" in msg  # and the examples
+
+
+def test_empty_text_is_still_called_empty() -> None:
+    with pytest.raises(InstructionError, match="the instruction is empty"):
+        parse_instruction("   ")
+
+
+def test_a_long_unknown_instruction_is_echoed_shortened() -> None:
+    with pytest.raises(InstructionError) as e:
+        parse_instruction("dance " * 50)
+    assert "did not understand 'dance dance" in str(e.value) and "…" in str(e.value)

@@ -61,16 +61,17 @@ class PolicyRuntime:
         self.model = model
         self.on_images = on_images
         self._lock = threading.Lock()
-        self._latency_s = 0.0
+        self._slow: LatencyPolicy | None = None  # the worker's wrapper: added latency, live
         self.policy = policy
         self.worker = self._make_worker(policy)
         self.controller = AsyncController(self.worker, policy.chunk_size, config)
         self.driver = PolicyDriver(self)
 
     def _make_worker(self, policy: Policy) -> ThreadWorker:
-        wrapped: Policy = LatencyPolicy(policy, self._latency_s) if self._latency_s else policy
+        latency_s = self._slow.latency_s if self._slow is not None else 0.0
+        self._slow = LatencyPolicy(policy, latency_s)
         cameras = SnapshotCameras(self.model, policy.cameras, on_images=self.on_images)
-        return ThreadWorker(wrapped, prepare=cameras)
+        return ThreadWorker(self._slow, prepare=cameras)
 
     # ---- instructions ------------------------------------------------------------------------
     def check_instruction(self, text: str) -> str:
@@ -108,15 +109,14 @@ class PolicyRuntime:
     # ---- live settings -------------------------------------------------------------------------
     @property
     def latency_s(self) -> float:
-        return self._latency_s
+        return self._slow.latency_s if self._slow is not None else 0.0
 
     def set_latency(self, latency_s: float) -> None:
-        """Add `latency_s` [s] of compute to every policy call (0 = none); stops the run."""
-        if latency_s < 0:
-            raise ValueError(f"latency must be >= 0 s, got {latency_s}")
+        """Add `latency_s` [s] of compute to every policy call from the next chunk on (0 =
+        none); a run goes on. ValueError for a value that is not finite or out of range."""
         with self._lock:
-            self._latency_s = float(latency_s)
-            self._swap(self.policy)
+            assert self._slow is not None
+            self._slow.latency_s = latency_s
 
     def swap_policy(self, policy: Policy) -> None:
         """Replace the running policy without a restart; the current run stops."""

@@ -17,6 +17,7 @@ import numpy as np
 import viser
 
 from app.ui import web_assets
+from app.ui.framing import frame_workspace
 from app.ui.meshes import BodyMesh, moving_bodies
 from app.ui.scene_stream import add_bodies
 from policy.features import FPS
@@ -119,6 +120,7 @@ def export_html(
     xpos, xquat = episode_poses(model, q)
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     try:
+        frame_workspace(server.initial_camera)  # recorded: the page opens on the workspace
         server.scene.set_up_direction("+z")
         server.scene.add_grid("/floor", width=2.0, height=2.0, position=(0.0, 0.0, -0.75))
         bodies = list(range(1, model.nbody))

@@ -23,6 +23,7 @@ EXAMPLES: Final = (
     "sort the cubes by colour",
 )
 
+ECHO_MAX_CHARS: Final = 60  # [characters] of the instruction quoted back in a refusal
 BIN_WORDS: Final = frozenset({"bin", "box", "basket", "container", "bucket", "tray"})
 CUBE_WORDS: Final = frozenset({"cube", "cubes", "block", "blocks", "one", "ones"})
 ZONE_WORDS: Final = frozenset(
@@ -68,6 +69,11 @@ def tokenize(text: str) -> list[str]:
 def parse_instruction(text: str) -> TaskSpec:
     """The task `text` asks for, or `InstructionError` naming why not (with examples)."""
     words = tokenize(text)
+    if not words and text.strip():
+        raise InstructionError(
+            f"I did not understand {_echo(text)}: instructions are in English, with the cube "
+            "colours red, green and blue"
+        )
     if not words:
         raise InstructionError("the instruction is empty")
     others = sorted({w for w in words if w in OTHER_COLOURS})
@@ -106,7 +112,13 @@ def parse_instruction(text: str) -> TaskSpec:
         raise InstructionError(
             "I cannot place a single cube on a zone; ask me to sort the cubes instead"
         )
-    raise InstructionError(f"I do not know how to {text.strip()!r}")
+    raise InstructionError(f"I did not understand {_echo(text)} (instructions are in English)")
+
+
+def _echo(text: str, max_chars: int = ECHO_MAX_CHARS) -> str:
+    """`text` quoted for a message, shortened to `max_chars` (the UI escapes it for markdown)."""
+    t = " ".join(text.split())
+    return repr(t if len(t) <= max_chars else t[: max_chars - 1] + "…")
 
 
 def _stack(colours: list[tuple[int, str]], rel: list[tuple[int, str]]) -> TaskSpec:
