@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -34,6 +35,7 @@ log = logging.getLogger(__name__)
 
 State = Literal["idle", "recording", "stopped", "saving"]
 MAX_SECONDS = 600.0  # [s] an episode stops growing after this (memory bound)
+RENDER_SHARE = 0.8  # of a save's progress bar: rendering the frames (then encoding the video)
 
 
 class RecorderError(RuntimeError):
@@ -69,6 +71,27 @@ class SaveJob:
     timing: EpisodeTiming | None = None
     error: BaseException | None = None
     done: threading.Event = field(default_factory=threading.Event)
+    started_s: float = field(default_factory=time.monotonic)  # [s] monotonic clock
+
+    def eta_s(self) -> float | None:
+        """Seconds left [s], extrapolated from the progress so far; None before any."""
+        if self.done.is_set():
+            return 0.0
+        if self.progress <= 0.0:
+            return None
+        elapsed = time.monotonic() - self.started_s
+        return elapsed * (1.0 - self.progress) / self.progress
+
+    def describe(self) -> str:
+        """One line for the UI, e.g. "rendering 45 / 90 frames, about 12 s left"."""
+        if self.done.is_set():
+            return self.stage
+        eta = self.eta_s()
+        left = f", about {eta:.0f} s left" if eta is not None else ""
+        if self.stage == "rendering":
+            done = round(self.progress / RENDER_SHARE * self.frames)
+            return f"rendering {done} / {self.frames} frames{left}"
+        return f"{self.stage} the video{left}"
 
     def wait(self, timeout: float | None = None) -> EpisodeTiming:
         """Block until saved; re-raises the worker's error."""
@@ -195,7 +218,7 @@ class Recorder:
         renderer: CameraRenderer | None = None
         try:
             writer = DatasetWriter(self.data_dir, job.dataset, image_size=self.image_size)
-            renderer = _ProgressRenderer(self.model, self.image_size, job, share=0.8)
+            renderer = _ProgressRenderer(self.model, self.image_size, job, share=RENDER_SHARE)
             timing = writer.write_episode_from_qpos(
                 ep.qpos, ep.states, ep.actions, ep.task, renderer=renderer
             )
