@@ -11,7 +11,13 @@ import sys
 from app.errors import CliError
 
 #: Subcommand modules, in the order `--help` lists them.
-COMMANDS = ("app.cli.serve", "app.cli.evaluate", "app.cli.demos", "app.cli.finetune")
+COMMANDS = (
+    "app.cli.serve",
+    "app.cli.evaluate",
+    "app.cli.demos",
+    "app.cli.finetune",
+    "app.cli.diagnose",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

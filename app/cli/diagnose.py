@@ -1,0 +1,83 @@
+"""`smolvla-playground diagnose`: a policy on recorded frames, open loop (predicted against
+recorded actions per joint, a PNG and one normalised error). Look here first when a trained
+policy fails in the sim: a large error on its own training data means units, camera mapping,
+normalisation or the state/action alignment are off, not the policy's skill."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from app.errors import CliError
+from app.runtime.policies import INFERENCE_HELP
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "diagnose",
+        help="a policy on recorded frames: predicted vs recorded actions (PNG + error)",
+        description=__doc__.splitlines()[0],
+    )
+    p.add_argument("--policy", required=True, help="tiny | checkpoint PATH | Hub id")
+    p.add_argument("--dataset", type=Path, required=True, metavar="DIR", help="recorded dataset")
+    p.add_argument(
+        "--episode", type=int, action="append", metavar="N", help="episode to check (repeat)"
+    )
+    p.add_argument("--stride", type=int, default=5, help="every Nth frame (default 5)")
+    p.add_argument("--max-frames", type=int, default=300, help="at most this many (default 300)")
+    p.add_argument(
+        "--out", type=Path, default=Path("diagnose.png"), help="the plot (default diagnose.png)"
+    )
+    p.add_argument("--inference", default="fast", metavar="NAME", help=INFERENCE_HELP)
+    p.add_argument("--json", action="store_true", help="print one JSON object as the last line")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from app.runtime.policies import load_policy
+    from policy.train.diagnose import DiagnoseError, open_loop, plot
+    from scenes.env import TabletopEnv
+
+    if args.stride < 1 or args.max_frames < 1:
+        raise CliError("--stride and --max-frames must be >= 1")
+    if not (args.dataset / "meta" / "info.json").is_file():
+        raise CliError(f"{args.dataset} is not a LeRobot dataset (no meta/info.json)")
+    env = TabletopEnv()
+    policy = load_policy(
+        args.policy,
+        env.model,
+        inference=args.inference,
+        wait=True,
+        say=lambda text: print(text, file=sys.stderr, flush=True),
+    )
+    bar = tqdm(total=0, desc="diagnose", unit="frame", file=sys.stderr)
+
+    def step(done: int, total: int) -> None:
+        bar.total = total
+        bar.update(done - bar.n)
+
+    try:
+        result = open_loop(
+            policy,
+            args.dataset,
+            episodes=args.episode,
+            stride=args.stride,
+            max_frames=args.max_frames,
+            on_frame=step,
+        )
+    except DiagnoseError as e:
+        raise CliError(str(e)) from None
+    finally:
+        bar.close()
+    out = plot(result, args.out)
+    print(f"{'joint':<16} normalised error")
+    for name, err in zip(result.summary()["joint_error"], result.joint_error, strict=True):
+        print(f"{name:<16} {err:6.3f}")
+    print(f"{'mean':<16} {result.error:6.3f}  over {len(result.frame)} frames; plot: {out}")
+    if args.json:
+        print(json.dumps({**result.summary(), "plot": str(out)}))
+    return 0
