@@ -88,3 +88,20 @@ def test_video_is_a_playable_mp4(capsys: pytest.CaptureFixture[str], tmp_path: P
     assert main(["eval", "--task", "pick_place", "--episodes", "1", "--seed", "2",
                  "--video", str(out)]) == 2  # fmt: skip
     assert "nothing is overwritten" in capsys.readouterr().err
+
+
+def test_grounding_counts_which_cube_was_lifted(capsys: pytest.CaptureFixture[str]) -> None:
+    s = _eval(capsys, "--task", "pick_place(green)", "--episodes", "2", "--seed", "0")
+    assert s["grounding"] == {"instructed": "green", "lifted": 2, "right": 2, "wrong": 0}
+    assert [e["lifted"] for e in s["per_episode"]] == ["green", "green"]
+    # positive control: told to move another cube, the expert lifts that one: a wrong pick
+    from app.runtime.rollout import run_episode
+    from policy.expert.scripted import ScriptedExpert
+    from scenes.env import TabletopEnv
+    from scenes.tasks import PickPlace
+
+    env = TabletopEnv()
+    r = run_episode(env, PickPlace("green"), ScriptedExpert(env.model), seed=0,
+                    instruction="put the blue cube in the bin")  # fmt: skip
+    assert r.lifted == "blue" and not r.success
+    assert _eval(capsys, "--task", "sort", "--episodes", "1")["grounding"] is None

@@ -174,6 +174,12 @@ def _finite(x: float) -> float | None:
 def _summary(args: argparse.Namespace, task: Any, results: list, videos: list) -> dict[str, Any]:
     ok = [r.time_s for r in results if r.success]
     lat = [r.mean_latency_s for r in results if not math.isnan(r.mean_latency_s)]
+    lifts = [r.lifted for r in results if r.lifted is not None]
+    grounding = None
+    if len(task.colors) == 1:  # one instructed cube: did the policy pick up that one?
+        right = sum(c == task.colors[0] for c in lifts)
+        grounding = {"instructed": task.colors[0], "lifted": len(lifts), "right": right,
+                     "wrong": len(lifts) - right}  # fmt: skip
     return {
         "task": str(task.spec),
         "policy": args.policy,
@@ -188,6 +194,7 @@ def _summary(args: argparse.Namespace, task: Any, results: list, videos: list) -
         "mean_time_to_success_s": _finite(float(np.mean(ok))) if ok else None,
         "idle_ticks": int(sum(r.idle_ticks for r in results)),
         "mean_latency_s": _finite(float(np.mean(lat))) if lat else None,
+        "grounding": grounding,
         "per_episode": [
             {
                 "seed": r.seed,
@@ -200,6 +207,7 @@ def _summary(args: argparse.Namespace, task: Any, results: list, videos: list) -
                 "chunks": r.chunks,
                 "mean_latency_s": _finite(r.mean_latency_s),
                 "errors": r.errors,
+                "lifted": r.lifted,
                 "video": v,
             }
             for r, v in zip(results, videos, strict=True)
@@ -212,12 +220,12 @@ def _print_table(s: dict[str, Any]) -> None:
     print(f"{s['task']} | policy {s['policy']} | {s['instruction']!r} | "
           f"latency {s['latency_s']:g} s, {mode}, {s['aggregate']}")  # fmt: skip
     print(f"{'seed':>6} {'success':>7} {'time [s]':>8} {'actions':>7} {'idle':>5} "
-          f"{'chunks':>6} {'errors':>6}")  # fmt: skip
+          f"{'chunks':>6} {'errors':>6} {'lifted':>6}")  # fmt: skip
     for e in s["per_episode"]:
         ok = "yes" if e["success"] else "no"
         print(
             f"{e['seed']:6d} {ok:>7} {e['time_s']:8.2f} {e['actions']:7d} "
-            f"{e['idle_ticks']:5d} {e['chunks']:6d} {e['errors']:6d}"
+            f"{e['idle_ticks']:5d} {e['chunks']:6d} {e['errors']:6d} {e['lifted'] or '-':>6}"
         )
     mean = s["mean_time_to_success_s"]
     shown = "-" if mean is None else f"{mean:.2f} s"
@@ -225,6 +233,10 @@ def _print_table(s: dict[str, Any]) -> None:
         f"success {s['successes']}/{s['episodes']} ({s['success_rate']:.0%}); "
         f"mean time to success {shown}; idle ticks {s['idle_ticks']}"
     )
+    g = s["grounding"]
+    if g is not None and g["lifted"]:
+        print(f"grounding: lifted the instructed {g['instructed']} cube in {g['right']} of "
+              f"{g['lifted']} episodes with a lift ({g['wrong']} another cube)")  # fmt: skip
 
 
 __all__ = ["register", "run"]

@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Final, Protocol
 
 import numpy as np
 
@@ -19,7 +19,9 @@ from policy.runtime.controller import AsyncConfig, AsyncController
 from policy.runtime.workers import InlineWorker
 from policy.types import Observation, Policy
 from scenes.env import TabletopEnv
-from scenes.tabletop import CONTROL_HZ
+from scenes.tabletop import CONTROL_HZ, CUBE_COLORS
+
+LIFT_M: Final = 0.03  # [m] a cube this far above its start has been picked up (grounding)
 
 #: Called every tick before the env steps: (env, target (6,) or None = hold, observation).
 OnTick = Callable[[TabletopEnv, np.ndarray | None, Observation | None], None]
@@ -50,6 +52,7 @@ class EpisodeResult:
     chunks: int  # chunks merged
     mean_latency_s: float  # [s] sim-time latency of the chunks (nan if none arrived)
     errors: int  # policy errors (each stops the run: the arm holds until the time limit)
+    lifted: str | None = None  # the first cube raised LIFT_M above where it started, or None
 
     def __post_init__(self) -> None:
         if not 0 <= self.idle_ticks <= self.waiting_ticks <= self.ticks:
@@ -95,6 +98,8 @@ def run_episode(
         return latest[env.tick]
 
     success = False
+    start_z = {c: float(env.cube_pos(c)[2]) for c in CUBE_COLORS}  # [m]
+    lifted: str | None = None
     try:
         while env.tick < max_ticks:
             obs = observe(text) if on_tick is not None else None
@@ -102,6 +107,10 @@ def run_episode(
             if on_tick is not None:
                 on_tick(env, action, obs)
             env.step(action)
+            if lifted is None:
+                lifted = next(
+                    (c for c in CUBE_COLORS if env.cube_pos(c)[2] - start_z[c] > LIFT_M), None
+                )
             if task.success(env):
                 success = True
                 break
@@ -119,4 +128,5 @@ def run_episode(
         chunks=s.chunks_received,
         mean_latency_s=s.latency_mean_s,
         errors=s.errors,
+        lifted=lifted,
     )
