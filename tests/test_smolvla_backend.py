@@ -166,7 +166,7 @@ def test_stock_serves_at_once_while_the_fast_path_warms_up(
     t0 = time.perf_counter()
     backend = SmolVLABackend.load(tiny_ckpt)  # fast="fast" is the default on CPU
     assert backend.speed_status() == "stock (fast path warming up: fast)"
-    torch.manual_seed(0)
+    backend.reset()  # the noise sequence restarts
     stock = backend.infer(_obs(3))
     assert time.perf_counter() - t0 < 60  # served without waiting for the fast path
     assert stock.actions.shape == (50, 6) and stock.timings["vision"] > 0
@@ -176,7 +176,7 @@ def test_stock_serves_at_once_while_the_fast_path_warms_up(
     assert backend.speed_status().startswith("fast (fast: bf16, ")
     assert backend.fast.rel_error is not None and backend.fast.rel_error < 0.01
     assert backend.fast.warm_up_s is not None and backend.fast.warm_up_s > 0
-    torch.manual_seed(0)  # the same noise as the stock chunk
+    backend.reset()  # the same noise as the stock chunk
     fast = backend.infer(_obs(3))
     assert _rel(fast.actions, stock.actions) < 0.01
     assert 0 < fast.timings["vision"] < fast.timings["total"]
@@ -213,3 +213,22 @@ def test_a_failing_fast_path_stays_stock_and_says_why(
 def test_an_unknown_fast_preset_lists_the_valid_ones(tiny_ckpt: Path) -> None:
     with pytest.raises(ValueError, match="fast-5steps"):
         SmolVLABackend.load(tiny_ckpt, fast="fastest")
+
+
+def test_an_episode_after_reset_repeats_its_chunks() -> None:
+    """The flow noise restarts at every reset: episode results do not depend on what ran
+    before in the process (eval is reproducible per seed)."""
+    from policy.smolvla.backend import load_policy_spec
+    from scenes.env import TabletopEnv
+
+    env = TabletopEnv()
+    policy = load_policy_spec("tiny", env.model, fast=None)
+    obs = Observation(0, np.zeros(6), "put the red cube in the bin", synthetic_images(0))
+    policy.reset()
+    first = [policy.infer(obs).actions for _ in range(2)]
+    policy.infer(obs)  # something else ran in between
+    policy.reset()
+    again = [policy.infer(obs).actions for _ in range(2)]
+    np.testing.assert_array_equal(first[0], again[0])
+    np.testing.assert_array_equal(first[1], again[1])
+    assert not np.array_equal(first[0], first[1])  # positive control: the noise does change

@@ -62,6 +62,8 @@ from scenes.so100 import so100_limits
 
 log = logging.getLogger(__name__)
 
+NOISE_SEED: Final = 0  # of the flow-matching noise after each reset()
+
 _BUILT_VLM: Final = re.compile(r"smolvlm-(tiny|full)-v(\d+)")
 DEFAULT_FAST: Final = "fast"  # the fast-path preset a CPU backend switches to (None: stock)
 
@@ -131,6 +133,9 @@ class SmolVLABackend:
         self.chunk_size = int(min(cfg.n_action_steps, cfg.chunk_size))  # H
         self._limits = so100_limits()  # (6, 2) SO-100 units
         self._lock = threading.Lock()
+        #: The flow-matching noise of every chunk, re-seeded by `reset()`: an episode's chunks
+        #: do not depend on what ran before it in this process (eval is reproducible per seed).
+        self._noise = torch.Generator().manual_seed(NOISE_SEED)
         self._vision_s = 0.0
         self._vision_t0 = 0.0
         self._timed_thread: int | None = None  # only infer()'s thread times the vision tower
@@ -230,7 +235,11 @@ class SmolVLABackend:
             batch = self.pre(raw)
             t1 = time.perf_counter()
             runner = self.fast.policy  # stock until the fast path serves
-            chunk = runner.predict_action_chunk(batch)  # (1, chunk_size, 6) normalized
+            cfg = self.policy.config
+            noise = torch.randn(1, cfg.chunk_size, cfg.max_action_dim, generator=self._noise).to(
+                cfg.device
+            )  # (1, chunk_size, max_action_dim) fp32
+            chunk = runner.predict_action_chunk(batch, noise=noise)  # (1, chunk_size, 6) normalized
             t2 = time.perf_counter()
             out = self.post(chunk)
             vision_s = self._vision_s
@@ -250,10 +259,11 @@ class SmolVLABackend:
         return ActionChunk(obs.timestep, clipped, obs.task, timings)
 
     def reset(self) -> None:
-        """Forget lerobot's internal queues (call per episode)."""
+        """Forget lerobot's internal queues and restart the noise sequence (call per episode)."""
         with self._lock:
             self.policy.reset()
             self.fast.reset()
+            self._noise.manual_seed(NOISE_SEED)
 
 
 def random_checkpoint(size: str, cache_dir: str | Path | None = None) -> Path:
