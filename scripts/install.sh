@@ -28,4 +28,7 @@ fi
 # The lock pins every package (torch's PyPI wheel is the CUDA build: about 6 GB, ~3 min).
 .venv/bin/python -m uv pip install -q --python .venv/bin/python -r requirements.lock
 .venv/bin/python -m uv pip install -q --python .venv/bin/python --no-deps -e .
+# Our tasks as a LeRobot env plugin (lerobot imports distributions named lerobot_env_*):
+.venv/bin/python -m uv pip install -q --python .venv/bin/python --no-deps \
+  -e plugins/lerobot_env_so100_tabletop
 echo "installed: $(.venv/bin/smolvla-playground --help | head -1)"

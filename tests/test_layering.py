@@ -16,6 +16,7 @@ VISER_ALLOWED = ("app/ui/", "app/classroom/")
 FORBIDDEN = {
     "scenes": {"torch", "lerobot", "viser", "policy", "app"},
     "policy": {"viser", "app"},
+    "plugins": {"viser", "app"},  # the lerobot env plugin wraps scenes/ and policy.features
     "app": set(),
 }
 
