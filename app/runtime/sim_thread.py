@@ -4,6 +4,13 @@ Everyone else talks to it through typed commands (`submit`) and reads immutable 
 (`latest`). Each tick: apply pending commands, ask the active driver for an arm target (SO-100
 units, or None to hold), step the physics one control period, publish a snapshot. It never
 renders and never touches viser. Times are wall-clock seconds unless named `sim_`.
+
+It survives anything a command, a driver or a listener does: a command that raises is reported
+and skipped; a driver that raises or returns a target that is not 6 finite numbers is detached
+(the arm holds its last target); a physics step that fails is reported and the arm holds (the
+scene is reset with its seed if the state is no longer finite); a snapshot listener that raises
+is reported. Reports go to `on_event` at most once per `REPORT_EVERY_S` for the same text
+(`errors` counts them all), and the loop goes on.
 """
 
 from __future__ import annotations
@@ -23,6 +30,8 @@ from scenes.env import SimSnapshot, SimUnstableError, TabletopEnv
 from scenes.tabletop import CONTROL_HZ
 
 log = logging.getLogger(__name__)
+
+REPORT_EVERY_S = 2.0  # [s] the same error is reported to `on_event` at most this often
 
 
 # ---- commands -----------------------------------------------------------------------------
@@ -96,7 +105,9 @@ class SimThread(threading.Thread):
         self._rtf_window: deque[tuple[float, float]] = deque(maxlen=61)  # (wall, sim)
         self._sim_total = 0.0
         self._snapshot_listeners: list[Callable[[SimSnapshot], None]] = []
-        self.error: BaseException | None = None
+        self.error: BaseException | None = None  # what stopped the thread, if anything did
+        self.errors = 0  # errors survived (commands, drivers, steps, listeners)
+        self._reported: dict[str, float] = {}  # text -> when last reported [s]
 
     # ---- API for other threads ------------------------------------------------------------
     def submit(self, cmd: Command) -> None:
@@ -148,9 +159,12 @@ class SimThread(threading.Thread):
         deadline = time.perf_counter()
         while not self._halt.is_set():
             start = time.perf_counter()
-            self._apply_commands()
-            if not self._paused:
-                self._tick()
+            try:
+                self._apply_commands()
+                if not self._paused:
+                    self._tick()
+            except Exception as e:  # anything not caught closer to its cause
+                self._report("error", f"control tick failed, the arm holds: {e!r}", e)
             end = time.perf_counter()
             self._work_ms.append(1e3 * (end - start))
             deadline += self.period
@@ -170,37 +184,85 @@ class SimThread(threading.Thread):
                 cmd = self._commands.get_nowait()
             except queue.Empty:
                 return
-            match cmd:
-                case Reset(seed=seed):
-                    self.env.reset(seed)
-                    if self._driver is not None:
-                        self._driver.on_reset(self.env)
-                    self._publish()
-                case SetPaused(paused=p):
-                    self._paused = p
-                case Call(fn=fn):
-                    fn(self.env)
+            try:
+                self._apply(cmd)
+            except Exception as e:  # a bad command is skipped; the arm holds
+                self._report("error", f"{type(cmd).__name__} failed, the arm holds: {e}", e)
+
+    def _apply(self, cmd: Command) -> None:
+        match cmd:
+            case Reset(seed=seed):
+                self.env.reset(seed)
+                if self._driver is not None:
+                    self._driver.on_reset(self.env)
+                self._publish()
+            case SetPaused(paused=p):
+                self._paused = bool(p)
+            case Call(fn=fn):
+                fn(self.env)
+            case _:
+                raise TypeError(f"not a sim command: {cmd!r}")
 
     def _tick(self) -> None:
         target = None
-        if self._driver is not None:
+        driver = self._driver
+        if driver is not None:
             try:
-                target = self._driver.next_target(self.env)
+                target = driver.next_target(self.env)
+                if target is not None:
+                    target = np.asarray(target, dtype=np.float64)
+                    if target.shape != (6,) or not np.all(np.isfinite(target)):
+                        raise ValueError(f"target {target!r} is not 6 finite SO-100 values")
             except Exception as e:  # a broken driver must not stop the physics
-                log.exception("driver failed")
-                self._driver = None
-                self._on_event(SimEvent("error", f"control stopped, the arm holds: {e}"))
+                target = None
+                if self._driver is driver:
+                    self._driver = None
+                self._report("error", f"control stopped, the arm holds: {e}", e)
         try:
             self.env.step(target)
         except SimUnstableError as e:
-            self._on_event(SimEvent("warning", str(e)))
-            if self._driver is not None:
-                self._driver.on_reset(self.env)
+            self._report("warning", str(e))
+            self._driver_reset()
+        except Exception as e:  # MuJoCo or the env failed: hold, and recover if need be
+            if not (
+                np.all(np.isfinite(self.env.data.qpos)) and np.all(np.isfinite(self.env.data.qvel))
+            ):
+                self.env.reset(self.env.seed)
+                self._driver_reset()
+            self._report("error", f"physics step failed, the arm holds: {e}", e)
         self._sim_total += self.period
         self._publish()
+
+    def _driver_reset(self) -> None:
+        if self._driver is not None:
+            try:
+                self._driver.on_reset(self.env)
+            except Exception as e:
+                self._driver = None
+                self._report("error", f"control stopped, the arm holds: {e}", e)
 
     def _publish(self) -> None:
         snap = self.env.snapshot()
         self._latest = snap
-        for fn in self._snapshot_listeners:
-            fn(snap)
+        for fn in list(self._snapshot_listeners):
+            try:
+                fn(snap)
+            except Exception as e:  # a broken listener must not stop the physics
+                self._report("error", f"a snapshot listener failed: {e}", e)
+
+    def _report(self, level: str, text: str, exc: BaseException | None = None) -> None:
+        """Log (with the traceback) and tell `on_event`, the same text at most once per
+        `REPORT_EVERY_S`; never raises."""
+        if level == "error":
+            self.errors += 1
+        now = time.monotonic()
+        if now - self._reported.get(text, -REPORT_EVERY_S) < REPORT_EVERY_S:
+            return
+        self._reported[text] = now
+        if len(self._reported) > 100:
+            self._reported = {t: w for t, w in self._reported.items() if now - w < REPORT_EVERY_S}
+        log.log(logging.ERROR if level == "error" else logging.WARNING, "%s", text, exc_info=exc)
+        try:
+            self._on_event(SimEvent(level, text))
+        except Exception:
+            log.exception("reporting a sim event failed")

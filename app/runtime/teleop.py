@@ -10,7 +10,8 @@ A target set by a drag is followed while the drag lasts; after `end_drag` (or a 
 followed until the arm has arrived or stalls, then dropped: the arm holds where it got to.
 `release` (a browser disconnect) drops the target at once and holds the measured pose. Positions
 are [m] in the world frame, quaternions wxyz, joint targets SO-100 units (5 x [deg], gripper
-[0..100]).
+[0..100]). Requests that are not finite are refused with `ValueError`; should the IK ever yield
+a target that is not finite, the request is dropped and the arm holds its measured pose.
 """
 
 from __future__ import annotations
@@ -100,6 +101,8 @@ class TeleopDriver:
     def jog(self, delta_pos: np.ndarray) -> None:
         """Move the TCP target by `delta_pos` (3,) [m] from the current target (or TCP)."""
         d = np.asarray(delta_pos, dtype=np.float64).reshape(3)
+        if not np.all(np.isfinite(d)):
+            raise ValueError(f"a jog must be finite, got {d}")
         with self._lock:
             base = self._req
             pos = (base.pos if base is not None else self._tcp_pos) + d
@@ -117,9 +120,12 @@ class TeleopDriver:
         self.release()
 
     def set_gripper(self, value: float) -> None:
-        """Gripper command [0 closed .. 100 open]."""
+        """Gripper command [0 closed .. 100 open] (clipped; `ValueError` if not finite)."""
+        v = float(value)
+        if not np.isfinite(v):
+            raise ValueError(f"a gripper command must be finite, got {v}")
         with self._lock:
-            self._gripper = float(np.clip(value, 0.0, 100.0))
+            self._gripper = float(np.clip(v, 0.0, 100.0))
 
     def tcp_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """The TCP position (3,) [m] and wxyz (4,) last seen by the sim thread."""
@@ -173,6 +179,12 @@ class TeleopDriver:
         out = sim_to_so100(q)  # (6,) SO-100 units
         out[5] = gripper
         out = np.clip(out, self._limits[:, 0], self._limits[:, 1])
+        if not np.all(np.isfinite(out)):  # never command NaN: drop the request, hold
+            with self._lock:
+                self._req = None
+                self._sync = True
+            self._q_cmd = None
+            out = None
         with self._lock:
             following = self._req is not None
         self._status = TeleopStatus(following, pos_err, applied_seq, applied_tick, gripper)
