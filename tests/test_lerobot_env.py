@@ -68,15 +68,37 @@ def test_lerobot_discovers_the_env_type_and_gym_id(plugin: Any) -> None:
 
 
 @pytest.mark.filterwarnings("ignore:.*symmetric and normalized space")  # absolute targets [deg]
-def test_gymnasium_env_checker_passes(plugin: Any) -> None:
+@pytest.mark.parametrize("cameras", [("top", "wrist"), ()])
+def test_gymnasium_env_checker_passes(plugin: Any, cameras: tuple[str, ...]) -> None:
     import gymnasium as gym
     from gymnasium.utils.env_checker import check_env
 
-    env = gym.make(plugin.GYM_ID, task="sort", image_size=64)
+    env = gym.make(plugin.GYM_ID, task="sort", image_size=64, cameras=cameras)
     try:
         check_env(env.unwrapped)
     finally:
         env.close()
+
+
+def test_cameras_off_renders_nothing(plugin: Any) -> None:
+    """``--env.cameras='[]'``: a state-only observation, no image features, no GL context."""
+    from lerobot.envs.utils import env_to_policy_features, preprocess_observation
+
+    cfg = plugin.SO100TabletopEnvConfig(task="pick_place", cameras=[])
+    assert cfg.cameras == () and set(env_to_policy_features(cfg)) == {ACTION, STATE}
+    env = cfg.make_env()
+    try:
+        obs, _ = env.reset(seed=0)
+        for _ in range(3):
+            obs, *_ = env.step(obs["agent_pos"])
+        assert set(obs) == {"agent_pos"} and env.unwrapped._renderer is None
+        assert set(preprocess_observation(obs)) == {STATE}
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match=r"cameras must be distinct names of \['top', 'wrist'\]"):
+        plugin.SO100TabletopEnvConfig(cameras=["side"])
+    with pytest.raises(ValueError, match="async envs"):
+        plugin.SO100TabletopEnvConfig(torch_seed=0).create_envs(2, use_async_envs=True)
 
 
 def test_keys_and_units_are_the_dataset_writers(plugin: Any) -> None:
@@ -195,21 +217,35 @@ class _Recorder:
         self.policy.reset()
 
 
-def test_lerobot_rollout_steps_like_our_sync_eval(plugin: Any, tiny_ckpt: Path) -> None:
-    """Same checkpoint, episode seed and noise stream: lerobot's rollout on the plugin executes
-    the same actions and ends in the same state as our eval's synchronous episode."""
+@dataclass(frozen=True)
+class _LerobotTiny:
+    """The tiny checkpoint as lerobot-eval builds it: policy, its processors, the env's."""
+
+    policy: Any  # SmolVLAPolicy
+    pre: Any
+    post: Any
+    env_pre: Any
+    env_post: Any
+
+    def rollout(self, vec: Any, seed: int) -> tuple[np.ndarray, np.ndarray]:
+        """lerobot's `rollout` of one episode at batch 1: (executed actions (ticks, 6) SO-100
+        units, final qpos)."""
+        from lerobot.scripts.lerobot_eval import rollout
+
+        data = rollout(
+            vec, self.policy, self.env_pre, self.env_post, self.pre, self.post, seeds=[seed]
+        )
+        qpos = vec.envs[0].unwrapped.sim.data.qpos.copy()
+        return data[ACTION][0].numpy().astype(np.float64), qpos
+
+
+@pytest.fixture(scope="module")
+def lerobot_tiny(plugin: Any, tiny_ckpt: Path) -> _LerobotTiny:
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.envs.factory import make_env_pre_post_processors
     from lerobot.policies.factory import make_policy, make_pre_post_processors
-    from lerobot.scripts.lerobot_eval import rollout
 
-    import policy.smolvla.backend as backend_module
-    from app.runtime.rollout import run_episode
-    from policy.smolvla.backend import SmolVLABackend
-
-    seed, ticks = 5, 60  # two chunks of 50; cameras rendered at ticks 0 and 50 only
-    cfg = plugin.SO100TabletopEnvConfig(task="pick_place", episode_length=ticks, image_stride=50)
-    vec = cfg.create_envs(1)["so100_tabletop"][0]
+    cfg = plugin.SO100TabletopEnvConfig(task="pick_place")
     policy_cfg = PreTrainedConfig.from_pretrained(tiny_ckpt)
     policy_cfg.pretrained_path = tiny_ckpt
     policy_cfg.device = "cpu"
@@ -219,18 +255,37 @@ def test_lerobot_rollout_steps_like_our_sync_eval(plugin: Any, tiny_ckpt: Path) 
         pretrained_path=str(tiny_ckpt),
         preprocessor_overrides={"device_processor": {"device": "cpu"}},
     )
-    env_pre, env_post = make_env_pre_post_processors(cfg, policy_cfg)
+    return _LerobotTiny(policy, pre, post, *make_env_pre_post_processors(cfg, policy_cfg))
+
+
+@pytest.fixture(scope="module")
+def tiny_stock(tiny_ckpt: Path) -> Policy:
+    """Our backend on lerobot's inference path (`--inference stock`)."""
+    from policy.smolvla.backend import SmolVLABackend
+
+    return SmolVLABackend.load(tiny_ckpt, device="cpu", fast=None)
+
+
+def test_lerobot_rollout_steps_like_our_sync_eval(
+    plugin: Any, lerobot_tiny: _LerobotTiny, tiny_stock: Policy
+) -> None:
+    """Same checkpoint, episode seed and noise stream: lerobot's rollout on the plugin executes
+    the same actions and ends in the same state as our eval's synchronous episode."""
+    import policy.smolvla.backend as backend_module
+    from app.runtime.rollout import run_episode
+
+    seed, ticks = 5, 60  # two chunks of 50; cameras rendered at ticks 0 and 50 only
+    cfg = plugin.SO100TabletopEnvConfig(task="pick_place", episode_length=ticks, image_stride=50)
+    vec = cfg.create_envs(1)["so100_tabletop"][0]
     # lerobot draws the flow-matching noise from torch's global generator; our backend draws it
     # from the global one too, or from its own generator re-seeded with NOISE_SEED per episode
     noise_seed = int(getattr(backend_module, "NOISE_SEED", 0))
     torch.manual_seed(noise_seed)
-    data = rollout(vec, policy, env_pre, env_post, pre, post, seeds=[seed])
-    theirs = data[ACTION][0].numpy().astype(np.float64)  # (ticks, 6) SO-100 units
+    theirs, their_qpos = lerobot_tiny.rollout(vec, seed)  # (ticks, 6) SO-100 units
     assert np.ptp(theirs, axis=0).max() > 1.0  # the arm is driven, not held
-    their_qpos = vec.envs[0].unwrapped.sim.data.qpos.copy()
     vec.close()
 
-    ours = _Recorder(SmolVLABackend.load(tiny_ckpt, device="cpu", fast=None))
+    ours = _Recorder(tiny_stock)
     env = TabletopEnv()
     torch.manual_seed(noise_seed)
     result = run_episode(
@@ -242,7 +297,50 @@ def test_lerobot_rollout_steps_like_our_sync_eval(plugin: Any, tiny_ckpt: Path) 
         np.concatenate(ours.chunks)[:ticks], np.clip(theirs, lim[:, 0], lim[:, 1])
     )
     np.testing.assert_array_equal(env.data.qpos, their_qpos)
-    assert not bool(data["success"].any()) and not result.success
+    assert not result.success
+
+
+def test_torch_seed_matches_our_eval_episode_after_episode(
+    plugin: Any, lerobot_tiny: _LerobotTiny, tiny_stock: Policy
+) -> None:
+    """``--env.torch_seed=0`` at batch 1, no seeding by hand: lerobot's rollout and our
+    synchronous stock eval execute the same actions on two consecutive episodes. Without it,
+    lerobot's second episode draws the noise that follows the first's and no longer matches."""
+    from app.runtime.rollout import run_episode
+
+    seeds, ticks = (5, 6), 60  # two chunks of 50 per episode
+    lim = so100_limits()
+    task = _Short(make_task("pick_place"), ticks / 30)
+
+    def lerobot(torch_seed: int | None) -> list[tuple[np.ndarray, np.ndarray]]:
+        cfg = plugin.SO100TabletopEnvConfig(
+            task="pick_place", episode_length=ticks, image_stride=50, torch_seed=torch_seed
+        )
+        vec = cfg.create_envs(1)["so100_tabletop"][0]
+        try:
+            return [lerobot_tiny.rollout(vec, s) for s in seeds]  # one vector env, as eval's
+        finally:
+            vec.close()
+
+    torch.manual_seed(1234)
+    torch.rand(17)  # whatever state the process left the global generator in
+    theirs = lerobot(torch_seed=0)
+    ours = _Recorder(tiny_stock)
+    env = TabletopEnv()
+    for seed, (actions, qpos) in zip(seeds, theirs, strict=True):
+        ours.chunks.clear()
+        result = run_episode(env, task, ours, seed=seed, threshold=0.0)
+        assert result.ticks == actions.shape[0] == ticks and len(ours.chunks) == 2
+        np.testing.assert_array_equal(
+            np.concatenate(ours.chunks)[:ticks], np.clip(actions, lim[:, 0], lim[:, 1])
+        )
+        np.testing.assert_array_equal(env.data.qpos, qpos)
+    assert not np.array_equal(theirs[0][0], theirs[1][0])  # two layouts, two trajectories
+
+    torch.manual_seed(0)  # the first episode's noise by hand, the second's left to lerobot
+    unseeded = lerobot(torch_seed=None)
+    np.testing.assert_array_equal(unseeded[0][0], theirs[0][0])
+    assert not np.array_equal(unseeded[1][0], theirs[1][0])
 
 
 @pytest.mark.slow

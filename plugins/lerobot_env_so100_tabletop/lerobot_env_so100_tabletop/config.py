@@ -9,6 +9,10 @@ Features follow the dataset writer (`policy.features`): ``agent_pos`` -> ``obser
 (6,) SO-100 units, ``pixels/<camera>`` -> ``observation.images.<camera>`` (H, W, 3) uint8,
 ``action`` (6,) SO-100 units. The env processors are identities: the env already speaks the
 dataset's units, and actions go back as absolute joint targets in the same units.
+
+``--env.cameras='[]'`` renders no camera at all (a state-only policy such as a privileged
+expert); ``--env.torch_seed=0`` makes a stochastic policy's episodes reproducible one by one
+(see `SO100TabletopEnvConfig.torch_seed`).
 """
 
 from __future__ import annotations
@@ -46,6 +50,18 @@ class SO100TabletopEnvConfig(EnvConfig):
     episode_length: int | None = None  # [control ticks]; default: the task's time limit
     image_size: int = IMAGE_SIZE  # [px] square camera images, as recorded
     image_stride: int = 1  # [control ticks] render the cameras every N ticks, hold in between
+    cameras: tuple[str, ...] = CAMERAS  # rendered and observed; () for a state-only policy
+    #: Re-seed torch's global generator with this on every episode reset (None: leave it).
+    #: lerobot's policies draw their sampling noise (SmolVLA's flow noise) from that generator
+    #: and `lerobot-eval` seeds it once per run, so an episode's noise depends on every episode
+    #: before it; with `torch_seed` it restarts each episode, as our SmolVLA backend's own
+    #: generator does (`NOISE_SEED` = 0, restarted by `reset()`): give 0 to match
+    #: `smolvla-playground eval` episode by episode. Opt-in because it is a side effect on
+    #: process-global state: everything else in the process that draws from torch's generator
+    #: (lerobot-train's dropout and augmentations when it evaluates in-process, another env)
+    #: replays the same numbers after each reset. Exact at `--eval.batch_size=1` (a batch draws
+    #: batched noise); refused with async envs, whose resets run in other processes.
+    torch_seed: int | None = None
     render_mode: str = "rgb_array"
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(default_factory=dict)
@@ -61,12 +77,15 @@ class SO100TabletopEnvConfig(EnvConfig):
             raise ValueError(f"episode_length must be >= 1 tick, got {self.episode_length}")
         if self.image_stride < 1:
             raise ValueError(f"image_stride must be >= 1 tick, got {self.image_stride}")
+        cams = self.cameras = tuple(self.cameras)  # draccus and callers may give a list
+        if any(c not in CAMERAS for c in cams) or len(set(cams)) != len(cams):
+            raise ValueError(f"cameras must be distinct names of {list(CAMERAS)}, got {cams}")
         self.features = {
             ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(6,)),
             "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(6,)),
         }
         self.features_map = {ACTION: ACTION, "agent_pos": OBS_STATE}
-        for cam in CAMERAS:
+        for cam in self.cameras:
             shape = (self.image_size, self.image_size, 3)
             self.features[_pixels(cam)] = PolicyFeature(type=FeatureType.VISUAL, shape=shape)
             self.features_map[_pixels(cam)] = image_key(cam)
@@ -88,6 +107,8 @@ class SO100TabletopEnvConfig(EnvConfig):
             "episode_length": self.episode_length,
             "image_size": self.image_size,
             "image_stride": self.image_stride,
+            "cameras": self.cameras,
+            "torch_seed": self.torch_seed,
             "render_mode": self.render_mode,
         }
 
@@ -102,8 +123,15 @@ class SO100TabletopEnvConfig(EnvConfig):
     ) -> dict[str, dict[int, gym.vector.VectorEnv]]:
         """``{"so100_tabletop": {0: VectorEnv}}``, like lerobot's default, except that an env
         whose episode ended does no more physics or rendering while the others finish
-        (`FreezeAfterEpisodeEnd`: the rollout ignores those steps anyway)."""
+        (`FreezeAfterEpisodeEnd`: the rollout ignores those steps anyway). `torch_seed` needs
+        the envs in this process: with async envs it raises ValueError."""
         import importlib
+
+        if self.torch_seed is not None and use_async_envs and n_envs > 1:
+            raise ValueError(
+                "torch_seed re-seeds torch in the process that resets the env; async envs reset "
+                "in worker processes: use --eval.use_async_envs=false or drop --env.torch_seed"
+            )
 
         if self.gym_id not in gym.registry:
             importlib.import_module(self.package_name)

@@ -23,8 +23,13 @@ Rendering is the cost (software EGL: about 15 frames/s per 256 px camera), physi
 Cameras are rendered every `image_stride` ticks and held in between: 1 (the default) is right
 for every policy; a chunking policy that reads images only when its queue is empty (SmolVLA's
 `select_action`, every `n_action_steps` ticks from the episode start) sees the same images
-with `image_stride = n_action_steps` at 1 / n of the cost. `render()` (lerobot's eval videos)
-gives the top camera of this tick, reusing the observation's image when it is fresh.
+with `image_stride = n_action_steps` at 1 / n of the cost. `cameras=()` renders nothing: the
+observation is ``{"agent_pos": ...}`` alone, for a policy that reads no image (the scripted
+expert), at physics speed. `render()` (lerobot's eval videos) gives the top camera of this
+tick, reusing the observation's image when it is fresh.
+
+`torch_seed`: re-seed torch's global generator on every `reset()` (off by default: a side
+effect on the whole process; see `SO100TabletopEnvConfig.torch_seed`).
 """
 
 from __future__ import annotations
@@ -64,13 +69,16 @@ class SO100TabletopEnv(gym.Env[dict[str, Any], np.ndarray]):
         episode_length: int | None = None,
         image_size: int = IMAGE_SIZE,
         image_stride: int = 1,
+        cameras: tuple[str, ...] = CAMERAS,
+        torch_seed: int | None = None,
         render_mode: str | None = "rgb_array",
     ) -> None:
         """`task`: a spec as our CLI takes it (``pick_place(green)``; `TaskError` lists the
         valid ones). `instruction`: the text given to the policy (default: the task's own).
         `episode_length` [control ticks]: default the task's time limit. `image_size` [px]:
         square camera images. `image_stride` [control ticks]: render the cameras every N
-        ticks (see the module docstring)."""
+        ticks (see the module docstring). `cameras`: those observed, of `CAMERAS` (top,
+        wrist); () for none. `torch_seed`: `torch.manual_seed` with it on every reset."""
         super().__init__()
         self._task: Task = TaskSpec.parse(task).build()
         self.task: str = str(self._task.spec)  # defaults filled in: pick_place(red)
@@ -85,12 +93,16 @@ class SO100TabletopEnv(gym.Env[dict[str, Any], np.ndarray]):
             raise ValueError(
                 f"image_size must be 16..{options.offscreen_size} px, got {image_size}"
             )
+        cameras = tuple(cameras)
+        if any(c not in CAMERAS for c in cameras) or len(set(cameras)) != len(cameras):
+            raise ValueError(f"cameras must be distinct names of {list(CAMERAS)}, got {cameras}")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.render_mode = render_mode
         self.image_size = image_size
         self.image_stride = image_stride
-        self.cameras: tuple[str, ...] = CAMERAS  # the dataset writer's: top, wrist
+        self.cameras: tuple[str, ...] = cameras  # of the dataset writer's: top, wrist
+        self.torch_seed = torch_seed
         self.sim = TabletopEnv(options)
         self._renderer: Any = None  # scenes.render.CameraRenderer, made on first render
         self._images: dict[str, np.ndarray] = {}  # camera -> (H, W, 3) uint8, held
@@ -99,23 +111,28 @@ class SO100TabletopEnv(gym.Env[dict[str, Any], np.ndarray]):
         lim = so100_limits().astype(np.float32)  # (6, 2) SO-100 units
         self.action_space = spaces.Box(lim[:, 0], lim[:, 1], dtype=np.float32)
         slack = np.array([STATE_SLACK_DEG] * 5 + [0.0], np.float32)  # gripper is clipped
-        pixels = {
-            c: spaces.Box(0, 255, (image_size, image_size, 3), dtype=np.uint8) for c in CAMERAS
+        obs_spaces: dict[str, spaces.Space[Any]] = {
+            "agent_pos": spaces.Box(lim[:, 0] - slack, lim[:, 1] + slack, dtype=np.float32),
         }
-        self.observation_space = spaces.Dict(
-            {
-                "agent_pos": spaces.Box(lim[:, 0] - slack, lim[:, 1] + slack, dtype=np.float32),
-                "pixels": spaces.Dict(pixels),
+        if cameras:
+            pixels = {
+                c: spaces.Box(0, 255, (image_size, image_size, 3), dtype=np.uint8) for c in cameras
             }
-        )
+            obs_spaces["pixels"] = spaces.Dict(pixels)
+        self.observation_space = spaces.Dict(obs_spaces)
 
     # ---- gymnasium API --------------------------------------------------------------------
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict[str, Any], dict[str, Any]]:
         """Our eval's layout for episode seed `seed`; without one, a seed drawn from the
-        env's generator (itself seeded by the last `seed` given)."""
+        env's generator (itself seeded by the last `seed` given). With `torch_seed`, torch's
+        global generator restarts from it (the policy's noise, drawn after this reset)."""
         super().reset(seed=seed)
+        if self.torch_seed is not None:
+            import torch  # only here: the env itself needs no torch
+
+            torch.manual_seed(self.torch_seed)
         episode_seed = int(seed) if seed is not None else int(self.np_random.integers(2**31 - 1))
         self.sim.reset(episode_seed)
         self._task.initialize_episode(self.sim, np.random.default_rng(episode_seed))
@@ -161,14 +178,15 @@ class SO100TabletopEnv(gym.Env[dict[str, Any], np.ndarray]):
         return self._renderer.render(self.sim.data.qpos, cameras)
 
     def _observation(self) -> dict[str, Any]:
+        obs: dict[str, Any] = {"agent_pos": self.sim.joints().astype(np.float32)}  # (6,)
+        if not self.cameras:
+            return obs
         tick = self.sim.tick
         if self._images_tick < 0 or tick % self.image_stride == 0:
             self._images = self._render(self.cameras)
             self._images_tick = tick
-        return {
-            "agent_pos": self.sim.joints().astype(np.float32),  # (6,) SO-100 units
-            "pixels": {c: img.copy() for c, img in self._images.items()},
-        }
+        obs["pixels"] = {c: img.copy() for c, img in self._images.items()}
+        return obs
 
 
 __all__ = ["SO100TabletopEnv", "episode_ticks"]
