@@ -1,21 +1,28 @@
 """Datasets on disk under the data directory: list them (read from `meta/` only), roll back an
-append a killed writer left half done, and move one to the trash (recoverable).
+append a killed writer left half done, move one to the trash (recoverable), and hold or copy
+them for a job that reads them (a finetune).
 
-Every function takes the data directory and a dataset name checked by `validate_name`, so a
-name typed in the browser never becomes an arbitrary path.
+Every function that takes a name checks it with `validate_name`, so a name typed in the browser
+never becomes an arbitrary path. `held(roots)` takes the datasets' writer locks (a save waits,
+trash refuses) for as long as a reader needs them whole; `copy_dataset` makes the snapshot a
+finetune then trains on, so saving into (or trashing) the original later cannot change it.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
+import shutil
 import time
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import pyarrow.parquet as pq
 
 from policy.data.journal import EpisodeJournal, WriterLock
-from policy.data.writer import NAME_PATTERN, DatasetNameError, validate_name
+from policy.data.writer import NAME_PATTERN, RESERVED_NAMES, DatasetNameError, validate_name
 
 
 @dataclass(frozen=True)
@@ -65,6 +72,8 @@ def list_datasets(data_dir: str | Path) -> list[DatasetSummary]:
         info_path = root / "meta" / "info.json"
         if NAME_PATTERN.fullmatch(root.name) is None or not info_path.is_file():
             continue
+        if root.name.lower() in RESERVED_NAMES:
+            continue
         recover_dataset(base, root.name)
         journal = EpisodeJournal(root)
         if journal.is_open:  # a live writer is appending: report the state before it
@@ -92,7 +101,10 @@ def trash_dataset(data_dir: str | Path, name: str) -> Path:
         raise DatasetNameError(f"no dataset named {name!r} in {data_dir}")
     lock = WriterLock(root)
     if not lock.try_acquire():
-        raise DatasetNameError(f"dataset {name!r} is being written; try again after the save")
+        raise DatasetNameError(
+            f"dataset {name!r} is in use (an episode is being saved into it, or a finetune is "
+            "copying it); try again in a moment"
+        )
     try:
         stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
         dest = Path(data_dir) / ".trash" / f"{name}-{stamp}"
@@ -107,4 +119,44 @@ def trash_dataset(data_dir: str | Path, name: str) -> Path:
         lock.release()
 
 
-__all__ = ["DatasetSummary", "list_datasets", "recover_dataset", "trash_dataset"]
+@contextlib.contextmanager
+def held(roots: Iterable[str | Path]) -> Iterator[None]:
+    """Hold the writer locks of the datasets at `roots` for the block: waits for a save in
+    progress to finish, rolls back an append a dead writer left half done, and then no episode
+    is written into them (saves wait) and `trash_dataset` refuses them until the block ends.
+    Locks are taken in path order, so two holders never deadlock."""
+    locks: list[WriterLock] = []
+    try:
+        for root in sorted({Path(r).resolve() for r in roots}):
+            lock = WriterLock(root)
+            lock.try_acquire(blocking=True)
+            locks.append(lock)
+            if root.exists():
+                EpisodeJournal(root).recover()
+        yield
+    finally:
+        for lock in reversed(locks):
+            lock.release()
+
+
+def copy_dataset(src: str | Path, dest: str | Path) -> Path:
+    """Copy the dataset at `src` to the new folder `dest` (hold its lock with `held`); the copy
+    is written under `<dest>.partial` and renamed, so `dest` is whole or absent."""
+    src, dest = Path(src), Path(dest)
+    if dest.exists():
+        raise FileExistsError(f"{dest} exists; nothing is overwritten")
+    partial = dest.with_name(dest.name + ".partial")
+    shutil.rmtree(partial, ignore_errors=True)
+    shutil.copytree(src, partial)
+    os.replace(partial, dest)
+    return dest
+
+
+__all__ = [
+    "DatasetSummary",
+    "copy_dataset",
+    "held",
+    "list_datasets",
+    "recover_dataset",
+    "trash_dataset",
+]

@@ -44,12 +44,17 @@ from scenes.render import CameraRenderer
 
 logger = logging.getLogger(__name__)
 
-NAME_PATTERN: Final = re.compile(r"[A-Za-z0-9_-]{1,64}")
+NAME_MAX_CHARS: Final = (
+    64  # app.limits.DATASET_NAME_MAX_CHARS is the same (policy/ can't import app/)
+)
+NAME_PATTERN: Final = re.compile(rf"[A-Za-z0-9_-]{{1,{NAME_MAX_CHARS}}}")
+#: folders of the data directory that are not datasets (compared in lower case)
+RESERVED_NAMES: Final = frozenset({"runs", "replays", ".trash"})
 REPO_PREFIX: Final = "local/"
 
 
 class DatasetNameError(ValueError):
-    """A dataset name that is not 1-64 characters of [A-Za-z0-9_-]."""
+    """A dataset name that is not 1-64 characters of [A-Za-z0-9_-], or a reserved one."""
 
 
 class EmptyEpisodeError(ValueError):
@@ -76,11 +81,18 @@ class EpisodeTiming(NamedTuple):
 
 
 def validate_name(name: str) -> str:
-    """`name` if it is a valid dataset name, else `DatasetNameError`."""
+    """`name` if it is a valid dataset name, else `DatasetNameError`: 1-64 characters of
+    A-Z a-z 0-9 _ -, and not one of the app's own folders (`RESERVED_NAMES`, any case)."""
     if not isinstance(name, str) or NAME_PATTERN.fullmatch(name) is None:
+        shown = repr(name) if len(repr(name)) <= 80 else repr(name)[:77] + "..."
         raise DatasetNameError(
-            f"invalid dataset name {name!r}: use 1-64 characters of A-Z a-z 0-9 _ - "
-            "(a name, not a path)"
+            f"invalid dataset name {shown}: use 1-{NAME_MAX_CHARS} characters of A-Z a-z 0-9 "
+            "_ - (a name, not a path)"
+        )
+    if name.lower() in RESERVED_NAMES:
+        raise DatasetNameError(
+            f"{name!r} is reserved for the app's own folder {name.lower()!r}; "
+            f"choose another dataset name (not one of {sorted(RESERVED_NAMES)})"
         )
     return name
 
@@ -356,6 +368,8 @@ __all__ = [
     "EmptyEpisodeError",
     "EpisodeTiming",
     "Frame",
+    "NAME_MAX_CHARS",
+    "RESERVED_NAMES",
     "repo_id_for",
     "validate_name",
 ]

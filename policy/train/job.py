@@ -1,14 +1,16 @@
 """A SmolVLA finetune as a job: lerobot's trainer (`lerobot-train`) in a subprocess, offline.
 
 `FinetuneJob(request).start()` checks the datasets (no episodes -> `NoEpisodesError`) and the
-base, takes the one-finetune-at-a-time lock (else `FinetuneBusy`), merges several datasets
-(`policy.train.data`), then runs `lerobot-train` in its own process group and parses its
-log (`step:N ... loss:X`) into `progress()` snapshots. `cancel()` terminates the group; the
-checkpoints saved before stay intact. The CLI (`app/cli/finetune.py`) and the UI panel use
-this same class. Bases: `tiny` (a tiny SmolVLA from scratch on a locally built SmolVLM), a
-checkpoint PATH (`--policy.path`), or a Hub id (online only). lerobot 0.6.1 normalizes with
-the training dataset's stats also when finetuning from a path (the lerobot#1763 fix); after
-training the checkpoint's action stats are compared with the dataset's, loudly.
+base, takes the one-finetune-at-a-time lock (else `FinetuneBusy`), snapshots the datasets
+under their writer locks into `<out>.dataset` (one is copied, several merged), so episodes
+saved into them later, or a trash, cannot change the run, then runs `lerobot-train` on the
+snapshot in its own process group and parses its log (`step:N ... loss:X`) into `progress()`
+snapshots. `cancel()` terminates the group; the checkpoints saved before stay intact. The CLI
+(`app/cli/finetune.py`) and the UI panel use this same class. Bases: `tiny` (a tiny SmolVLA
+from scratch on a locally built SmolVLM), a checkpoint PATH (`--policy.path`), or a Hub id
+(online only). lerobot 0.6.1 normalizes with the training dataset's stats also when finetuning
+from a path (the lerobot#1763 fix); after training the checkpoint's action stats are compared
+with the dataset's, loudly.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Final
 
+from policy.data.store import copy_dataset, held
 from policy.features import IMAGE_PREFIX
 from policy.net import hub_offline
 from policy.smolvla.checkpoint import (
@@ -153,7 +156,7 @@ class FinetuneJob:
         infos = check_datasets(req.datasets)
         if req.out_dir.exists():
             raise FinetuneError(f"{req.out_dir} exists; choose a new --out dir")
-        if len(infos) > 1 and self.merged_root.exists():
+        if self.merged_root.exists():
             raise FinetuneError(f"{self.merged_root} exists; choose a new --out dir")
         rename: dict[str, str] = {}
         if is_hub_id(req.policy):
@@ -233,7 +236,12 @@ class FinetuneJob:
     def _run(self, infos: list, args: list[str]) -> None:
         req = self.request
         try:
-            root = infos[0].root if len(infos) == 1 else merge_datasets(infos, self.merged_root)
+            with held(req.datasets):  # a save in progress finishes first; later ones wait
+                infos = check_datasets(req.datasets)
+                if len(infos) == 1:
+                    root = copy_dataset(infos[0].root, self.merged_root)
+                else:
+                    root = merge_datasets(infos, self.merged_root)
             if self._cancel.is_set():
                 self._set(state="cancelled")
                 return
