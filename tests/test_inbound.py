@@ -244,7 +244,9 @@ def test_rights_are_checked_before_viser_changes_state(rig: Rig) -> None:
     f = InboundFilter.install(
         server,
         allow=allow,
-        on_reject=lambda c, hd, why: told.append((c, getattr(hd, "label", None) or hd.name, why)),
+        on_reject=lambda c, hd, why, kind: told.append(
+            (c, getattr(hd, "label", None) or hd.name, why)
+        ),
     )
     f.register(h["checkbox"], allow=lambda cid, handle: True)  # anyone may tick this one
     f.register(h["number"], allow=broken)  # a failing check refuses

@@ -14,7 +14,8 @@ wrappers that run first, on the event loop, and pass viser a clean copy of the m
   (a str is the reason for a refusal), for every click, value and gizmo drag update;
 - values are checked against the handle (`app.classroom.checks`).
 A refused value never reaches viser: the handle is unchanged for everyone, the sender's own
-display is put back, and `on_reject(client_id, handle, reason)` may tell the browser why.
+display is put back, and `on_reject(client_id, handle, reason, kind)` may tell the browser
+why (`kind` is the `Refusal`).
 Other client -> server messages (button holds, form submits, commands, camera, scene clicks)
 change no handle state and are not filtered here: the Gate checks their callbacks.
 
@@ -64,7 +65,7 @@ BLOCKED: Final = (
 
 type InboundHandle = _GuiInputHandle[Any] | TransformControlsHandle
 type Allow = Callable[[int, Any], bool | str]  # (client_id, handle) -> True | False | reason
-type OnReject = Callable[[int, Any, str], None]  # (client_id, handle, reason)
+type OnReject = Callable[[int, Any, str, Refusal], None]  # (client_id, handle, reason, kind)
 
 
 @dataclass(frozen=True)
@@ -135,7 +136,7 @@ class InboundFilter:
         """Pin viser (`InboundPinError` if it differs), then filter the server's and every
         connection's inbound GUI and gizmo messages. `allow(client_id, handle)` is the default
         rights check (True: allowed, False or a reason str: refused); `on_reject(client_id,
-        handle, reason)` hears every refused value; `max_len` [characters] caps text inputs;
+        handle, reason, kind)` hears every refused value; `max_len` [characters] caps text inputs;
         `restore_sender` sends the refused client the handle's current value back."""
         if server in _INSTALLED:
             raise InboundPinError("an InboundFilter is already installed on this server")
@@ -353,7 +354,7 @@ class InboundFilter:
         self._count(client_id, r.kind, f"{label!r:.60}: {r.reason}")
         if self.on_reject is not None:
             try:
-                self.on_reject(client_id, handle, r.reason)
+                self.on_reject(client_id, handle, r.reason, r.kind)
             except Exception:
                 log.exception("inbound filter: on_reject raised for client %s", client_id)
 

@@ -7,13 +7,17 @@ Pure logic, no viser: clients are integer ids. Rights:
 - teacher: everything, including taking control, ending a turn, finetunes, deleting datasets
   and resetting the scene; unlocked by the passcode given at server start.
 On a loopback bind with no passcode, everyone (the single local user) is a teacher. Wrong
-passcodes are refused and slowed down (exponential back-off per client). Times are seconds
-(monotonic clock).
+passcodes are refused and slowed down: an exponential back-off per remote address (2, 4, 8 ...
+s, so reconnecting does not reset it), and a global budget of wrong tries per minute from all
+addresses together. Per-browser state (instruction rate, address) goes on disconnect; the
+back-off stays with the address. `on_seat_change(fn)` hears every change of driver, including
+an idle seat expiring. Times are seconds (monotonic clock).
 """
 
 from __future__ import annotations
 
 import hmac
+import logging
 import secrets
 import threading
 import time
@@ -22,7 +26,18 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from enum import Enum
 
-from app.limits import INSTRUCTION_MAX_CHARS, INSTRUCTIONS_PER_MINUTE
+from app.limits import (
+    GENERATED_PASSCODE_CHARS,
+    INSTRUCTION_MAX_CHARS,
+    INSTRUCTIONS_PER_MINUTE,
+    PASSCODE_ALPHABET,
+    PASSCODE_BACKOFF_MAX_S,
+    PASSCODE_GLOBAL_FAILURES_PER_MINUTE,
+    PASSCODE_MAX_CHARS,
+    PASSCODE_MIN_CHARS,
+)
+
+log = logging.getLogger(__name__)
 
 
 class Role(Enum):
@@ -47,17 +62,20 @@ class AccessConfig:
     idle_timeout_s: float = 120.0
     max_instruction_chars: int = INSTRUCTION_MAX_CHARS
     instructions_per_minute: int = INSTRUCTIONS_PER_MINUTE
+    backoff_max_s: float = PASSCODE_BACKOFF_MAX_S
+    global_failures_per_minute: int = PASSCODE_GLOBAL_FAILURES_PER_MINUTE
 
     def __post_init__(self) -> None:
         if not self.loopback and not self.passcode:
             raise ValueError("serving beyond loopback needs a teacher passcode")
-        if self.passcode is not None and len(self.passcode) < 4:
-            raise ValueError("a teacher passcode needs at least 4 characters")
+        if self.passcode is not None and len(self.passcode) < PASSCODE_MIN_CHARS:
+            raise ValueError(f"a teacher passcode needs at least {PASSCODE_MIN_CHARS} characters")
 
 
 def generate_passcode() -> str:
-    """A passcode that is easy to read aloud to a class (6 digits)."""
-    return f"{secrets.randbelow(10**6):06d}"
+    """A passcode to read aloud to a class: `GENERATED_PASSCODE_CHARS` (10) characters of an
+    alphabet without look-alikes (no 0/O, 1/I/L), about 50 bits."""
+    return "".join(secrets.choice(PASSCODE_ALPHABET) for _ in range(GENERATED_PASSCODE_CHARS))
 
 
 class AccessControl:
@@ -71,9 +89,13 @@ class AccessControl:
         self._clients: set[int] = set()
         self._driver: int | None = None
         self._last_drive = 0.0
-        self._failures: dict[int, int] = {}
-        self._locked_until: dict[int, float] = {}
+        self._address: dict[int, str] = {}  # client -> remote address
+        self._failures: dict[str, int] = {}  # address -> wrong passcodes in a row
+        self._locked_until: dict[str, float] = {}  # address -> no tries before this
+        self._global_failures: deque[float] = deque()  # when, from any address
+        self.wrong_passcodes = 0  # wrong tries counted (not those refused while locked out)
         self._instructions: dict[int, deque[float]] = {}
+        self._seat_listeners: list[Callable[[int | None, int | None], None]] = []
 
     @property
     def open_access(self) -> bool:
@@ -81,16 +103,36 @@ class AccessControl:
         return self.config.loopback and not self.config.passcode
 
     # ---- clients ------------------------------------------------------------------------------
-    def connect(self, client: int) -> None:
+    def connect(self, client: int, address: str | None = None) -> None:
+        """A browser connected from `address` (its remote IP: the key of the passcode
+        back-off; None: its own id is the key)."""
         with self._lock:
             self._clients.add(client)
+            self._address[client] = address or f"client {client}"
 
     def disconnect(self, client: int) -> None:
-        with self._lock:
+        """A browser left: its seat, role and counters go (the back-off stays with its
+        address)."""
+        with self._seat_change():
             self._clients.discard(client)
             self._teachers.discard(client)
+            self._address.pop(client, None)
+            self._instructions.pop(client, None)
             if self._driver == client:
                 self._driver = None
+
+    def tracked_clients(self) -> set[int]:
+        """Every client id some per-client state is kept for (for leak checks)."""
+        with self._lock:
+            return self._clients | self._teachers | set(self._address) | set(self._instructions)
+
+    def on_seat_change(self, fn: Callable[[int | None, int | None], None]) -> None:
+        """`fn(old_driver, new_driver)` after every change of the seat, on the thread that
+        made it (keep it short; it must not call back into this object's locks' holders)."""
+        self._seat_listeners.append(fn)
+
+    def _seat_change(self) -> _SeatChange:
+        return _SeatChange(self)
 
     def role(self, client: int) -> Role:
         with self._lock:
@@ -105,7 +147,7 @@ class AccessControl:
 
     @property
     def driver(self) -> int | None:
-        with self._lock:
+        with self._seat_change():
             self._expire_idle()
             return self._driver
 
@@ -115,7 +157,7 @@ class AccessControl:
         idle timer. `client=None` means the server itself (always allowed)."""
         if client is None:
             return
-        with self._lock:
+        with self._seat_change():
             self._expire_idle()
             role = self._role(client)
             if right is Right.TEACH and role is not Role.TEACHER:
@@ -153,7 +195,7 @@ class AccessControl:
     # ---- the driving seat ---------------------------------------------------------------------
     def request_control(self, client: int) -> bool:
         """Take the free seat (True) or learn it is taken (False). Teachers always get it."""
-        with self._lock:
+        with self._seat_change():
             self._expire_idle()
             if self._driver is None or self._driver == client or self._role(client) is Role.TEACHER:
                 self._driver = client
@@ -162,12 +204,12 @@ class AccessControl:
             return False
 
     def release(self, client: int) -> None:
-        with self._lock:
+        with self._seat_change():
             if self._driver == client:
                 self._driver = None
 
     def hand_over(self, client: int, to: int) -> None:
-        with self._lock:
+        with self._seat_change():
             if self._driver != client and self._role(client) is not Role.TEACHER:
                 raise NotAllowed("Only the driver (or the teacher) can hand over control.")
             if to not in self._clients:
@@ -177,7 +219,7 @@ class AccessControl:
 
     def end_turn(self, client: int) -> None:
         """The teacher ends whoever's turn it is."""
-        with self._lock:
+        with self._seat_change():
             if self._role(client) is not Role.TEACHER:
                 raise NotAllowed("Only the teacher can end a driver's turn.")
             self._driver = None
@@ -191,18 +233,64 @@ class AccessControl:
 
     # ---- teacher passcode ---------------------------------------------------------------------
     def unlock_teacher(self, client: int, passcode: str) -> bool:
-        """True if `passcode` is right. Wrong tries lock the client out for 2^n seconds."""
+        """True if `passcode` is right. A wrong try locks the client's address out for 2^n
+        seconds (n wrong tries in a row from it, at most `backoff_max_s`); past
+        `global_failures_per_minute` wrong tries from all addresses, everyone waits."""
         now = self._clock()
         with self._lock:
-            until = self._locked_until.get(client, 0.0)
+            address = self._address.get(client, f"client {client}")
+            until = self._locked_until.get(address, 0.0)
             if now < until:
                 raise NotAllowed(f"Too many wrong passcodes; try again in {until - now:.0f} s.")
+            g = self._global_failures
+            while g and now - g[0] > 60.0:
+                g.popleft()
+            if len(g) >= self.config.global_failures_per_minute:
+                raise NotAllowed(
+                    "Too many wrong passcodes on this server; try again in "
+                    f"{60.0 - (now - g[0]):.0f} s."
+                )
             expected = self.config.passcode
-            if expected and hmac.compare_digest(passcode.encode(), expected.encode()):
+            typed = passcode if isinstance(passcode, str) else ""
+            if (
+                expected
+                and len(typed) <= PASSCODE_MAX_CHARS
+                and hmac.compare_digest(typed.encode(), expected.encode())
+            ):
                 self._teachers.add(client)
-                self._failures.pop(client, None)
+                self._failures.pop(address, None)
                 return True
-            n = self._failures.get(client, 0) + 1
-            self._failures[client] = n
-            self._locked_until[client] = now + min(2.0**n, 300.0)
+            n = self._failures.get(address, 0) + 1
+            self._failures[address] = n
+            self._locked_until[address] = now + min(2.0**n, self.config.backoff_max_s)
+            g.append(now)
+            self.wrong_passcodes += 1
+            if len(self._failures) > 10_000:  # forget addresses whose lock ended long ago
+                old = [a for a, t in self._locked_until.items() if now - t > 3600.0]
+                for a in old:
+                    self._failures.pop(a, None)
+                    self._locked_until.pop(a, None)
+            log.warning("wrong teacher passcode from %s (%d in a row)", address, n)
             return False
+
+
+class _SeatChange:
+    """`with access._seat_change():` holds the lock and, after releasing it, tells the seat
+    listeners if the driver changed inside the block."""
+
+    def __init__(self, access: AccessControl) -> None:
+        self.access = access
+
+    def __enter__(self) -> None:
+        self.access._lock.acquire()
+        self.before = self.access._driver
+
+    def __exit__(self, *exc: object) -> None:
+        after = self.access._driver
+        self.access._lock.release()
+        if after != self.before:
+            for fn in list(self.access._seat_listeners):
+                try:
+                    fn(self.before, after)
+                except Exception:
+                    log.exception("seat listener failed")

@@ -10,7 +10,8 @@ import sys
 import time
 from pathlib import Path
 
-from app.classroom.gate import resolve_passcode
+from app.classroom.gate import PASSCODE_FILE_ENV, resolve_passcode
+from app.classroom.origin import normalise_origin
 from app.errors import CliError
 from app.limits import PASSCODE_MAX_CHARS, PASSCODE_MIN_CHARS
 from app.runtime.policies import INFERENCE_HELP
@@ -37,8 +38,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--teacher-passcode",
         metavar="CODE",
-        help="unlocks the teacher role and turns on roles (also: env SMOLVLA_TEACHER_PASSCODE); "
-        "generated and printed when serving beyond loopback without one",
+        help="unlocks the teacher role and turns on roles (also: env SMOLVLA_TEACHER_PASSCODE, "
+        "or the first line of the file env SMOLVLA_TEACHER_PASSCODE_FILE names); generated and "
+        "printed when serving beyond loopback without one",
+    )
+    p.add_argument(
+        "--allow-origin",
+        action="append",
+        default=[],
+        metavar="ORIGIN",
+        help="also accept browser pages from ORIGIN (scheme://host[:port], or *; repeatable); "
+        "by default only pages this server served may open its websocket",
     )
     p.add_argument(
         "--idle-timeout",
@@ -76,14 +86,22 @@ def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     _check_bindable(args.host, args.port)
     busy = args.port != 0 and _port_busy(args.host, args.port)
-    passcode, generated = resolve_passcode(args.host, args.teacher_passcode)
+    try:
+        passcode, generated = resolve_passcode(args.host, args.teacher_passcode)
+    except ValueError as e:
+        raise CliError(str(e)) from None
     if passcode is not None and not PASSCODE_MIN_CHARS <= len(passcode) <= PASSCODE_MAX_CHARS:
         raise CliError(
-            "the teacher passcode (--teacher-passcode or SMOLVLA_TEACHER_PASSCODE) needs "
+            f"the teacher passcode (--teacher-passcode, SMOLVLA_TEACHER_PASSCODE or "
+            f"{PASSCODE_FILE_ENV}) needs "
             f"{PASSCODE_MIN_CHARS} to {PASSCODE_MAX_CHARS} characters"
         )
     if not args.idle_timeout > 0:
         raise CliError(f"--idle-timeout must be > 0 seconds, got {args.idle_timeout}")
+    try:
+        origins = tuple(normalise_origin(o) for o in args.allow_origin)
+    except ValueError as e:
+        raise CliError(f"--allow-origin: {e}") from None
     from app.ui.playground import Playground, ServeConfig  # heavy imports after arg checks
 
     app = Playground(
@@ -98,6 +116,7 @@ def run(args: argparse.Namespace) -> int:
             inference=args.inference,
             teacher_passcode=passcode,
             idle_timeout_s=args.idle_timeout,
+            allow_origins=origins,
         )
     )
     if busy and app.port != args.port:
@@ -106,7 +125,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"SmolVLA Playground at {app.url}  (Ctrl-C to stop)", flush=True)
     if generated:
         print(f"Teacher passcode: {passcode}  (serving beyond loopback needs one)", flush=True)
-    elif passcode is not None:
+    elif passcode is not None:  # given by the user: never printed (it would reach the logs)
         print("Roles are on: browsers watch until they request control.", flush=True)
     try:
         while app.sim.is_alive():

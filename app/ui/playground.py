@@ -10,8 +10,12 @@ from pathlib import Path
 import numpy as np
 import viser
 
+from app.classroom.checks import Refused, finite_in
 from app.classroom.gate import Gate, is_loopback
+from app.classroom.inbound import InboundFilter
+from app.classroom.origin import OriginCheck
 from app.classroom.roles import AccessConfig, AccessControl, Right
+from app.limits import TEXT_INPUT_MAX_CHARS
 from app.runtime.drivers import JointTargetDriver
 from app.runtime.policies import load_policy
 from app.runtime.policy_runtime import PolicyRuntime
@@ -27,6 +31,7 @@ from app.ui.panels.record import RecordPanel
 from app.ui.panels.teleop import TeleopPanel
 from app.ui.refresh import RefreshLoop
 from app.ui.scene_stream import SceneStreamer
+from app.ui.text import md_escape, plain
 from policy.runtime.controller import AsyncConfig
 from scenes.env import TabletopEnv
 from scenes.so100 import MOTOR_NAMES, so100_limits
@@ -50,6 +55,7 @@ class ServeConfig:
     verbose: bool = False  # viser's own logging
     teacher_passcode: str | None = None  # None on loopback: one local user with every right
     idle_timeout_s: float = 120.0  # [s] a driver's seat is freed after this without driving
+    allow_origins: tuple[str, ...] = ()  # websocket Origins accepted besides this server's
 
 
 class Playground:
@@ -82,11 +88,17 @@ class Playground:
         self._status_loop = RefreshLoop("status-line", 2.0, self._update_status)
 
     def _build_server(self) -> None:
-        """The viser server, its theme and framing, the roles and the 3D scene stream."""
+        """The viser server with, before any GUI exists, the Origin check and the inbound
+        filter (every browser message is checked before viser applies it); its theme and
+        framing, the roles and the 3D scene stream."""
         config = self.config
         self.server = viser.ViserServer(
             host=config.host, port=config.port, label="SmolVLA Playground", verbose=config.verbose
         )
+        self.origin = OriginCheck.install(
+            self.server, bind_host=config.host, allow=config.allow_origins
+        )
+        self.inbound = InboundFilter.install(self.server, max_len=TEXT_INPUT_MAX_CHARS)
         self.server.gui.configure_theme(**web_assets.theme())
         self.server.gui.main_panel.dock_right()  # the control panel docked at the right edge
         self.access = AccessControl(
@@ -96,7 +108,10 @@ class Playground:
                 idle_timeout_s=config.idle_timeout_s,
             )
         )
-        self.gate = Gate(self.server, self.access)
+        self.gate = Gate(self.server, self.access, self.inbound)
+        # an input nobody registered needs the driving seat; every refusal is told
+        self.inbound.allow = self.gate.allow_for(Right.DRIVE)
+        self.inbound.on_reject = self.gate.rejected
         cam = self.server.initial_camera
         cam.position = (0.75, -0.55, 0.45)  # [m] looking at the workspace from the front right
         cam.look_at = (0.18, 0.0, 0.05)
@@ -135,6 +150,7 @@ class Playground:
             on_datasets_changed=self._datasets_changed,
             notify=self._say,
             gate=self.gate,
+            in_use=lambda name: self.finetune_panel.datasets_in_use(name),
         )
         self.finetune_panel = FinetunePanel(
             self.server,
@@ -190,12 +206,15 @@ class Playground:
 
     # ---- messages to every browser -----------------------------------------------------------
     def notify(self, event: SimEvent) -> None:
-        getattr(log, event.level if event.level != "info" else "info")(event.text)
+        """`event` to the log and, as text (`app.ui.text.plain`), to every browser."""
+        level = event.level if event.level in LEVEL_COLOR else "error"
+        getattr(log, level)("%s", event.text)
+        body = plain(event.text)
         for client in self.server.get_clients().values():
             try:  # called from the sim thread too: a failed notice must never stop it
                 client.add_notification(
-                    event.level.capitalize(),
-                    event.text,
+                    level.capitalize(),
+                    body,
                     auto_close_seconds=8.0,
                     color=LEVEL_COLOR.get(event.level),
                 )
@@ -212,11 +231,12 @@ class Playground:
             self.server,
             self.gate,
             order=self.status.order + 0.5,  # each browser's Control folder under the status
+            address_of=self.origin.address,
         )
         reset = gui.add_button("Reset", hint="New seed: cubes placed anew, arm at home")
         self.pause = gui.add_button("Pause", hint="Freeze / resume the physics")
-        reset.on_click(self.gate.on(Right.TEACH, lambda _: self.reset()))
-        self.pause.on_click(self.gate.on(Right.DRIVE, lambda _: self.toggle_pause()))
+        self.gate.button(reset, Right.TEACH, lambda _: self.reset())
+        self.gate.button(self.pause, Right.DRIVE, lambda _: self.toggle_pause())
 
     def _build_views(self) -> None:
         gui = self.server.gui
@@ -239,6 +259,7 @@ class Playground:
             lim = so100_limits()
             now = self.env.joints()
             self.sliders = []
+            self._slider_range = [(float(np.floor(lo)), float(np.ceil(hi))) for lo, hi in lim]
             for i, motor in enumerate(MOTOR_NAMES):
                 unit = "0..100" if motor == "gripper" else "deg"
                 s = gui.add_slider(
@@ -255,14 +276,19 @@ class Playground:
         def cb(event: viser.GuiEvent) -> None:
             if event.client is None:  # set from Python (e.g. a reset), not by a person
                 return
+            try:  # the inbound filter checked it; a number is checked again where it is used
+                value = finite_in(self.gate.read(event.target), *self._slider_range[index])
+            except Refused as e:
+                self.gate.tell(event.client_id, f"{event.target.label}: {e.reason}")
+                return
             self.take_over()
-            self.joints.set_joint(index, float(event.target.value), self.sim.latest().target)
+            self.joints.set_joint(index, value, self.sim.latest().target)
 
         return cb
 
     def last_instruction(self) -> str:
         """The instruction last run (or the one typed in the instruction box)."""
-        return self.runtime.status().instruction or self.panel.text.value
+        return self.runtime.status().instruction or self.gate.read(self.panel.text)
 
     def take_over(self) -> None:
         """Manual control from now: the policy run stops, the arm holds where it is."""
@@ -288,7 +314,7 @@ class Playground:
         self.cam_image.image = np.concatenate([images["top"], images["wrist"]], axis=1)
 
     def _on_camera_error(self, message: str) -> None:
-        self.cam_status.content = f"**Camera images unavailable:** {message}"
+        self.cam_status.content = f"**Camera images unavailable:** {md_escape(message)}"
         self.notify(SimEvent("error", message))
 
     def status_text(self) -> str:

@@ -1,8 +1,10 @@
 """The per-browser "Control" folder: who you are, who drives now, Request / Release / Hand over,
 and the teacher's passcode unlock, Take control and End turn.
 
-Each browser gets its own folder (`client.gui`), rebuilt on every connect; a disconnect releases
-that browser's seat (the teleop panel drops a drag that browser was holding). A thread
+Each browser gets its own folder (`client.gui`), rebuilt on every connect; its inputs may be used
+by that browser whatever its role (the passcode box is capped at `PASSCODE_MAX_CHARS`). A
+disconnect releases that browser's seat and frees everything kept for it (`Gate.forget`; the
+teleop panel drops a drag that browser was holding). A thread
 refreshes every folder's status line at `rate_hz`, which is also when an idle driver's seat is
 seen to expire. With open access (loopback, no passcode) no folder is built: the single local
 user has every right and sees no prompt.
@@ -12,12 +14,14 @@ from __future__ import annotations
 
 import logging
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import viser
 
-from app.classroom.gate import Gate
+from app.classroom.gate import EVERYONE, Gate
 from app.classroom.roles import NotAllowed, Role
+from app.limits import PASSCODE_MAX_CHARS
 from app.ui.refresh import RefreshLoop
 
 log = logging.getLogger(__name__)
@@ -51,10 +55,13 @@ class ControlPanel:
         gate: Gate,
         order: float | None = None,
         rate_hz: float = 2.0,
+        address_of: Callable[[int], str | None] = lambda client_id: None,
     ) -> None:
-        """`order` places the folder among the shared GUI elements."""
+        """`order` places the folder among the shared GUI elements; `address_of(client_id)` is
+        a browser's remote address (what wrong passcodes are counted against)."""
         self.server, self.gate, self.access = server, gate, gate.access
         self._order = order
+        self._address_of = address_of
         self._views: dict[int, _View] = {}
         self._lock = threading.Lock()
         server.on_client_connect(self._connect)
@@ -63,24 +70,31 @@ class ControlPanel:
 
     # ---- connect / disconnect -------------------------------------------------------------------
     def _connect(self, client: viser.ClientHandle) -> None:
-        self.access.connect(client.client_id)
+        cid = client.client_id
+        self.access.connect(cid, self._address_of(cid))
         if self.access.open_access:
             return
-        gui, cid = client.gui, client.client_id
+        gui, gate = client.gui, self.gate
         with gui.add_folder("Control", order=self._order):
             status = gui.add_markdown("")
             request = gui.add_button("Request control", color="green")
             release = gui.add_button("Release control")
-            hand_to = gui.add_dropdown("Hand over to", ("(nobody else here)",))
+            hand_to = gate.value(
+                gui.add_dropdown("Hand over to", ("(nobody else here)",)), EVERYONE
+            )
             hand_over = gui.add_button("Hand over")
-            passcode = gui.add_text("Teacher passcode", "", hint="given when the server started")
+            passcode = gate.value(
+                gui.add_text("Teacher passcode", "", hint="given when the server started"),
+                EVERYONE,
+                max_len=PASSCODE_MAX_CHARS,
+            )
             unlock = gui.add_button("Unlock teacher")
             end_turn = gui.add_button("End driver's turn", color="red", visible=False)
-        request.on_click(lambda _: self._request(cid))
-        release.on_click(lambda _: self._release(cid))
-        hand_over.on_click(lambda _: self._hand_over(cid))
-        unlock.on_click(lambda _: self._unlock(cid))
-        end_turn.on_click(lambda _: self._end_turn(cid))
+        gate.button(request, EVERYONE, lambda _: self._request(cid))
+        gate.button(release, EVERYONE, lambda _: self._release(cid))
+        gate.button(hand_over, EVERYONE, lambda _: self._hand_over(cid))
+        gate.button(unlock, EVERYONE, lambda _: self._unlock(cid))
+        gate.button(end_turn, EVERYONE, lambda _: self._end_turn(cid))
         view = _View(status, request, release, hand_to, hand_over, passcode, unlock, end_turn)
         with self._lock:
             self._views[cid] = view
@@ -88,7 +102,7 @@ class ControlPanel:
 
     def _disconnect(self, client: viser.ClientHandle) -> None:
         cid = client.client_id
-        self.access.disconnect(cid)
+        self.gate.forget(cid)
         with self._lock:
             self._views.pop(cid, None)
         self.refresh()
@@ -113,7 +127,7 @@ class ControlPanel:
         if view is None:
             return
         try:
-            to = int(view.hand_to.value.removeprefix("browser "))
+            to = int(str(self.gate.read(view.hand_to)).removeprefix("browser "))
             self.access.hand_over(cid, to)
             self.gate.tell(to, f"{browser_label(cid)} handed control to you.", title="Control")
         except ValueError:
@@ -127,7 +141,7 @@ class ControlPanel:
             view = self._views.get(cid)
         if view is None:
             return
-        code = view.passcode.value
+        code = self.gate.read(view.passcode)
         view.passcode.value = ""
         try:
             ok = self.access.unlock_teacher(cid, code)

@@ -5,8 +5,11 @@ Self-contained: `FinetunePanel(server, runtime, data_dir, notify, gate, inferenc
 Training is a `policy.train.job.FinetuneJob` (a `lerobot-train` subprocess), polled at 2 Hz on
 a daemon thread; loading a policy and the quick evaluation run on their own threads, so no
 GUI callback blocks. The browser only sends dropdown choices and checkbox states, never a
-path: labels map to server-side paths in `app.runtime.catalog`. Errors go to `notify(level,
-text)` and to the log.
+path: labels map to server-side paths in `app.runtime.catalog`. Every input is checked by the
+inbound filter (teacher only, numbers within `app.limits`) and read back through `Gate.read`;
+Start finetune and Quick evaluation are rate limited per browser. Names, tasks and log lines are
+escaped before they enter markdown; the loss plot is sent only when new points arrived,
+decimated to `LOSS_PLOT_POINTS`. Errors go to `notify(level, text)` and to the log.
 """
 
 from __future__ import annotations
@@ -22,11 +25,14 @@ import numpy as np
 import viser
 import viser.uplot
 
-from app.classroom.gate import Gate
+from app.classroom.checks import finite_in
+from app.classroom.gate import EVERYONE, Gate
 from app.classroom.roles import Right
+from app.limits import BATCH_SIZE_MAX, EVAL_EPISODES_MAX, FINETUNE_STEPS_MAX, LOSS_PLOT_POINTS
 from app.runtime.catalog import RUNS_DIR, find_checkpoints, policy_choices, quick_eval
 from app.runtime.policies import load_policy
 from app.runtime.policy_runtime import PolicyRuntime
+from app.ui.text import md_escape
 from policy.net import hub_offline
 
 if TYPE_CHECKING:
@@ -71,6 +77,7 @@ class FinetunePanel:
         self._bases: dict[str, str] = {}
         self._policies: dict[str, str] = {}
         self._busy = threading.Lock()  # one load / eval at a time
+        self._loss_sent = -1  # loss points in the plot the browsers have
         self._build()
         self.refresh()
 
@@ -80,8 +87,8 @@ class FinetunePanel:
         with gui.add_folder("Finetune"):
             self._ds_folder = gui.add_folder("Datasets")
             self.base = gui.add_dropdown("Base", (TINY,))
-            self.steps = gui.add_number("Steps", 200, min=1, max=100_000, step=1)
-            self.batch = gui.add_number("Batch size", 8, min=1, max=256, step=1)
+            self.steps = gui.add_number("Steps", 200, min=1, max=FINETUNE_STEPS_MAX, step=1)
+            self.batch = gui.add_number("Batch size", 8, min=1, max=BATCH_SIZE_MAX, step=1)
             self.start_button = gui.add_button("Start finetune", color="green")
             self.cancel_button = gui.add_button("Cancel", color="red", disabled=True)
             self.refresh_button = gui.add_button("Refresh lists")
@@ -102,20 +109,25 @@ class FinetunePanel:
         with gui.add_folder("Policy"):
             self.policy = gui.add_dropdown("Policy", ("scripted (expert)",))
             self.use_button = gui.add_button("Use this policy")
-            self.eval_episodes = gui.add_number("Eval episodes", 5, min=1, max=100, step=1)
+            self.eval_episodes = gui.add_number(
+                "Eval episodes", 5, min=1, max=EVAL_EPISODES_MAX, step=1
+            )
             self.eval_button = gui.add_button("Quick evaluation")
             self.eval_result = gui.add_markdown("")
-        teach, on = Right.TEACH, self.gate.on
+        teach, gate = Right.TEACH, self.gate
         for handle in (self.base, self.steps, self.batch, self.policy, self.eval_episodes):
-            self.gate.value(handle, teach, lambda _: None)
-        self.start_button.on_click(on(teach, lambda _: self._start()))
-        self.cancel_button.on_click(on(teach, lambda _: self._cancel()))
-        self.refresh_button.on_click(lambda _: self.refresh())
-        self.use_button.on_click(
-            on(teach, lambda _: self._background(self._use, self.policy.value))
+            gate.value(handle, teach)
+        gate.button(self.start_button, teach, lambda _: self._start(), action="finetune")
+        gate.button(self.cancel_button, teach, lambda _: self._cancel())
+        gate.button(self.refresh_button, EVERYONE, lambda _: self.refresh(), action="refresh")
+        gate.button(
+            self.use_button, teach, lambda _: self._background(self._use, gate.read(self.policy))
         )
-        self.eval_button.on_click(
-            on(teach, lambda _: self._background(self._eval, self.policy.value))
+        gate.button(
+            self.eval_button,
+            teach,
+            lambda _: self._background(self._eval, gate.read(self.policy)),
+            action="quick_eval",
         )
 
     def refresh(self, select: str | None = None) -> None:
@@ -126,7 +138,7 @@ class FinetunePanel:
     def _refresh(self, select: str | None) -> None:
         from policy.data.store import list_datasets
 
-        ticked = {name: box.value for name, box in self._ds_boxes.items()}
+        ticked = {name: self.gate.read(box) for name, box in self._ds_boxes.items()}
         for box in self._ds_boxes.values():
             box.remove()
         self._ds_boxes.clear()
@@ -136,14 +148,14 @@ class FinetunePanel:
                 label = f"{d.name} ({d.episodes} ep)"
                 value = ticked.get(d.name, len(datasets) == 1)
                 box = self.server.gui.add_checkbox(label, value)
-                self.gate.value(box, Right.TEACH, lambda _: None)
+                self.gate.value(box, Right.TEACH)
                 self._ds_boxes[d.name] = box
                 self._ds_tasks[d.name] = d.tasks
         runs = {f"checkpoint: {k}": str(v) for k, v in find_checkpoints(self.data_dir).items()}
         self._bases = {TINY: "tiny", **runs, **({HUB_BASE: HUB_BASE} if hub_online() else {})}
         self.base.options = tuple(self._bases)
         self._policies = policy_choices(self.data_dir)
-        current = self.policy.value
+        current = self.gate.read(self.policy)
         self.policy.options = tuple(self._policies)
         if select in self._policies:
             self.policy.value = select
@@ -152,7 +164,15 @@ class FinetunePanel:
 
     # ---- finetune -----------------------------------------------------------------------
     def _selected(self) -> list[str]:
-        return [name for name, box in self._ds_boxes.items() if box.value]
+        return [name for name, box in self._ds_boxes.items() if self.gate.read(box) is True]
+
+    def datasets_in_use(self, name: str) -> str | None:
+        """Why dataset `name` may not be trashed now (a finetune on it runs), else None."""
+        job = self.job
+        if job is None or job.progress().finished:
+            return None
+        used = {p.name for p in job.request.datasets}
+        return "a finetune trains on it" if name in used else None
 
     def _start(self) -> None:
         from policy.train.job import FinetuneJob, FinetuneRequest
@@ -161,9 +181,10 @@ class FinetunePanel:
         if not names:
             self._notify("warning", "Tick at least one dataset with episodes to finetune on.")
             return
-        base = self._bases.get(self.base.value)
+        base_label = self.gate.read(self.base)
+        base = self._bases.get(base_label)
         if base is None:
-            self._notify("error", f"unknown base {self.base.value!r}; press Refresh lists")
+            self._notify("error", f"unknown base {base_label!r}; press Refresh lists")
             return
         stamp = time.strftime("%Y%m%d-%H%M%S")
         out = self.data_dir / RUNS_DIR / f"{stamp}-{'-'.join(names)[:40]}"
@@ -171,8 +192,8 @@ class FinetunePanel:
             request = FinetuneRequest(
                 datasets=tuple(self.data_dir / n for n in names),
                 policy=base,
-                steps=int(self.steps.value),
-                batch_size=int(self.batch.value),
+                steps=int(finite_in(self.gate.read(self.steps), 1, FINETUNE_STEPS_MAX)),
+                batch_size=int(finite_in(self.gate.read(self.batch), 1, BATCH_SIZE_MAX)),
                 out_dir=out,
             )
             job = FinetuneJob(request)
@@ -182,6 +203,7 @@ class FinetunePanel:
             self._notify("error", f"Finetune not started: {e}")
             return
         self.job, self._task_text = job, self._ds_tasks.get(names[0], ("",))[0]
+        self._loss_sent = -1
         self.start_button.disabled, self.cancel_button.disabled = True, False
         self._notify("info", f"Finetune started: {len(names)} dataset(s), {request.steps} steps")
         threading.Thread(
@@ -221,11 +243,14 @@ class FinetunePanel:
         self.status.content = (
             f"**{p.state}**: step {p.step} / {p.total}{loss}{eta} ({p.elapsed_s:.0f} s)"
         )
-        if p.loss:
-            steps, losses = zip(*p.loss, strict=True)
-            self.plot.data = (np.asarray(steps, float), np.asarray(losses, float))
-        tail = "\n".join(line[-160:] for line in p.log_tail[-12:])
-        self.log_tail.content = f"```\n{tail}\n```"
+        if p.loss and len(p.loss) != self._loss_sent:  # only new points are worth sending
+            pts = np.asarray(p.loss, float)  # (n, 2) step, loss
+            if len(pts) > LOSS_PLOT_POINTS:  # bounded: evenly spaced, first and newest kept
+                pts = pts[np.unique(np.linspace(0, len(pts) - 1, LOSS_PLOT_POINTS).astype(int))]
+            self.plot.data = (pts[:, 0].copy(), pts[:, 1].copy())
+            self._loss_sent = len(p.loss)
+        tail = "  \n".join(md_escape(line[-160:]) for line in p.log_tail[-12:])
+        self.log_tail.content = tail
 
     # ---- policies -----------------------------------------------------------------------
     def _background(self, fn: Callable[[str], None], label: str) -> None:
@@ -257,21 +282,22 @@ class FinetunePanel:
     def _eval(self, label: str) -> None:
         spec = self._spec(label)
         text = self._task_text or self._default_instruction()
-        n = int(self.eval_episodes.value)
-        self.eval_result.content = f"evaluating {label} on '{text}' ({n} episodes)..."
+        n = int(finite_in(self.gate.read(self.eval_episodes), 1, EVAL_EPISODES_MAX))
+        name, task = md_escape(label), md_escape(text)
+        self.eval_result.content = f"evaluating {name} on '{task}' ({n} episodes)..."
 
         def step(i: int, ok: bool) -> None:
             self.eval_result.content = (
-                f"evaluating {label}: episode {i + 1}/{n} {'✓' if ok else '✗'}"
+                f"evaluating {name}: episode {i + 1}/{n} {'✓' if ok else '✗'}"
             )
 
         try:
             r = quick_eval(spec, text, n, on_episode=step, inference=self.inference)
         except Exception as e:
-            self.eval_result.content = f"evaluation of {label} failed: {e}"
+            self.eval_result.content = f"evaluation of {name} failed: {md_escape(e)}"
             raise
         self.eval_result.content = (
-            f"**{label}** on `{r.task}`: {r.successes}/{r.episodes} successes "
+            f"**{name}** on {md_escape(r.task)}: {r.successes}/{r.episodes} successes "
             f"({100 * r.success_rate:.0f} %)"
         )
         self._notify("info", f"{label}: success {r.successes}/{r.episodes} on {r.task}")

@@ -18,11 +18,14 @@ import numpy as np
 import viser
 import viser.uplot
 
+from app.classroom.checks import Refused, finite_in
 from app.classroom.gate import Gate
 from app.classroom.roles import NotAllowed, Right
+from app.limits import INSTRUCTION_MAX_CHARS, LATENCY_MAX_S
 from app.runtime.policy_runtime import InstructionRefused, PolicyRuntime
 from app.runtime.sim_thread import SimThread
 from app.ui.refresh import RefreshLoop
+from app.ui.text import md_escape
 from policy.runtime.queue import AGGREGATE_FUNCTIONS
 from scenes.so100 import so100_to_sim
 from scenes.tabletop import ARM_JOINTS, TCP_SITE
@@ -111,19 +114,19 @@ class PolicyPanel:
         with gui.add_form(None) as form:
             self.text = gui.add_text("Instruction", "put the red cube in the bin")
             self.run_button = gui.add_button("Run", hint="Enter also runs")
-        gate.value(self.text, Right.DRIVE, lambda _: None)
+        gate.value(self.text, Right.DRIVE, max_len=INSTRUCTION_MAX_CHARS)
 
         def run_clicked(event: viser.GuiEvent) -> None:
             self._submit(event.client_id)
             form.submit()  # clears the browsers' "edited" marks; ignored below
 
-        self.run_button.on_click(gate.on(Right.DRIVE, run_clicked))
+        gate.button(self.run_button, Right.DRIVE, run_clicked)
 
         form.on_submit(
             gate.on(Right.DRIVE, lambda e: e.client_id is None or self._submit(e.client_id))
         )
         self.stop_button = gui.add_button("Stop", color="red", hint="Drop the queue; hold")
-        self.stop_button.on_click(gate.on(Right.DRIVE, lambda _: self.runtime.stop()))
+        gate.button(self.stop_button, Right.DRIVE, lambda _: self.runtime.stop())
         self.message = gui.add_markdown("")
 
     def _build_queue_views(self) -> None:
@@ -162,7 +165,7 @@ class PolicyPanel:
         gate.value(
             self.g_slider,
             Right.DRIVE,
-            lambda e: self.runtime.controller.set_threshold(e.target.value),
+            self._checked(lambda v: self.runtime.controller.set_threshold(v), 0.0, 1.0),
         )
         self.agg = gui.add_dropdown(
             "aggregate",
@@ -173,17 +176,41 @@ class PolicyPanel:
         gate.value(
             self.agg,
             Right.DRIVE,
-            lambda e: self.runtime.controller.set_aggregate(e.target.value),
+            lambda e: self.runtime.controller.set_aggregate(self._aggregate(e)),
         )
         self.latency = gui.add_slider(
             "added latency [s]",
             min=0.0,
-            max=2.0,
+            max=LATENCY_MAX_S,
             step=0.1,
             initial_value=0.0,
             hint="Extra compute time per chunk, to see what slow inference does",
         )
-        gate.value(self.latency, Right.DRIVE, lambda e: self.runtime.set_latency(e.target.value))
+        gate.value(
+            self.latency,
+            Right.DRIVE,
+            self._checked(lambda v: self.runtime.set_latency(v), 0.0, LATENCY_MAX_S),
+        )
+
+    def _checked(self, use: Callable[[float], None], lo: float, hi: float):
+        """An input callback that passes `use` the last accepted value, checked again to be a
+        finite number in [lo, hi] (a bad one is refused with a message, never used)."""
+
+        def cb(event: viser.GuiEvent) -> None:
+            try:
+                value = finite_in(self.gate.read(event.target), lo, hi)
+            except Refused as e:
+                self.gate.tell(event.client_id, f"{event.target.label}: {e.reason}")
+                return
+            use(value)
+
+        return cb
+
+    def _aggregate(self, event: viser.GuiEvent) -> str:
+        name = self.gate.read(event.target)
+        if name not in AGGREGATE_FUNCTIONS:
+            raise ValueError(f"unknown aggregate {name!r}; one of {list(AGGREGATE_FUNCTIONS)}")
+        return name
 
     def _build_paths(self) -> None:
         """The planned path ahead of the gripper and the executed trail, in the 3D scene."""
@@ -208,17 +235,18 @@ class PolicyPanel:
 
     def _submit(self, client_id: int | None) -> None:
         """Run the instruction in the box for browser `client_id` (limits checked per browser)."""
+        typed = self.gate.read(self.text)
         try:
-            self.gate.access.check_instruction(client_id, self.text.value)
-            text = self.runtime.run(self.text.value)
+            self.gate.access.check_instruction(client_id, typed)
+            text = self.runtime.run(typed)
         except NotAllowed as e:
             self.gate.tell(client_id, str(e))
             return
         except (InstructionRefused, ValueError) as e:
-            self.message.content = f"**Not run:** {e}"
+            self.message.content = f"**Not run:** {md_escape(e)}"
             self._notify("warning", str(e))
             return
-        self.message.content = f"**Running:** {text}"
+        self.message.content = f"**Running:** {md_escape(text)}"
         self._on_run()
 
     # ---- refresh ---------------------------------------------------------------------------------
@@ -239,14 +267,15 @@ class PolicyPanel:
             self.counters.content = (
                 f"chunks received **{st.chunks_received}** · latency mean **{lat}**, "
                 f"p95 **{p95}** · idle ticks **{st.idle_ticks}** · overlaps aggregated "
-                f"**{st.overlaps_aggregated}** · policy **{self.runtime.policy.name}**"
-                + (f" · inference: {speed()}" if callable(speed) else "")
+                f"**{st.overlaps_aggregated}** · policy **{md_escape(self.runtime.policy.name)}**"
+                + (f" · inference: {md_escape(speed())}" if callable(speed) else "")
             )
             if st.state == "error" and st.error != self._last_error:
-                self.message.content = f"**Policy error, the arm holds:** {st.error_line}"
+                line = md_escape(st.error_line)
+                self.message.content = f"**Policy error, the arm holds:** {line}"
                 self._notify("error", f"policy error, the arm holds: {st.error_line}")
             elif st.state == "done" and self._last_error != "done":
-                self.message.content = f"**Done:** {st.instruction}"
+                self.message.content = f"**Done:** {md_escape(st.instruction)}"
             self._last_error = st.error if st.state == "error" else st.state
             t = time.perf_counter() - self._t0
             lat_ms = 1e3 * st.latency_mean_s if not np.isnan(st.latency_mean_s) else 0.0

@@ -4,24 +4,31 @@
 The gizmo sits at the tool centre point whenever nobody drags it (refreshed at `rate_hz` from
 the sim's latest snapshot through forward kinematics on this panel's own `MjData`). Gizmo
 callbacks are `async` so their start/update/end phases arrive in order; they only record the
-newest request in the `TeleopDriver` (no blocking work on viser's event loop).
+newest request in the `TeleopDriver` (no blocking work on viser's event loop). The inbound
+filter checks the drive right and the pose (finite, unit quaternion, within `GIZMO_BOUNDS_M`)
+of every drag update before viser stores it; a drag whose browser loses the seat (handed over,
+ended, expired, gone) is dropped at once and the arm holds.
 """
 
 from __future__ import annotations
 
 import logging
+import threading
 from collections.abc import Callable
 
 import mujoco
 import numpy as np
 import viser
 
+from app.classroom.checks import Refused, finite_in
 from app.classroom.gate import Gate
 from app.classroom.roles import Right
+from app.limits import GIZMO_BOUNDS_M, JOG_STEP_MM
 from app.runtime.policy_runtime import InstructionRefused, PolicyRuntime
 from app.runtime.sim_thread import SimThread
 from app.runtime.teleop import TeleopDriver
 from app.ui.refresh import RefreshLoop
+from app.ui.text import md_escape
 from scenes.tabletop import TCP_SITE
 
 log = logging.getLogger(__name__)
@@ -73,7 +80,9 @@ class TeleopPanel:
         self.fk = TcpFK(sim.env.model)
         self.dragging = False
         self.drags = 0  # drags started (for tests and the status line)
+        self.drops = 0  # drags dropped before their end (seat lost, browser gone)
         self._drag_client: int | None = None
+        self._drag_lock = threading.Lock()  # the drag state: viser's loop, seat changes
         self._resume = ""  # the instruction that was running when a person took over
         self._build()
         self._loop = RefreshLoop("teleop-panel", rate_hz, self.refresh)
@@ -85,9 +94,14 @@ class TeleopPanel:
         self.gizmo = scene.add_transform_controls(
             GIZMO, scale=0.12, line_width=4.0, depth_test=False, position=pos, wxyz=wxyz
         )
-        drive = self.gate.on
+        gate = self.gate
+        if gate.inbound is not None:
+            gate.inbound.register(
+                self.gizmo, allow=gate.allow_for(Right.DRIVE), bounds=GIZMO_BOUNDS_M
+            )
         self.gizmo.on_update(self._on_gizmo)
         self.server.on_client_disconnect(self._on_disconnect)
+        gate.access.on_seat_change(self._on_seat_change)
         with gui.add_folder("Teleop"):
             self.take_button = gui.add_button("Take over", hint="Stop the policy; drive by hand")
             self.back_button = gui.add_button("Hand back", hint="Resume the last instruction")
@@ -97,18 +111,18 @@ class TeleopPanel:
             self.jog_step = gui.add_slider("jog step [mm]", 1.0, 50.0, 1.0, 10.0)
             self.message = gui.add_markdown("Drag the gizmo at the gripper, or jog: W/S A/D E/Q")
         D = Right.DRIVE
-        self.take_button.on_click(drive(D, lambda _: self.take_over()))
-        self.back_button.on_click(drive(D, lambda e: self.hand_back()))
-        self.open_button.on_click(drive(D, lambda e: self._grip(100.0, e.client)))
-        self.close_button.on_click(drive(D, lambda e: self._grip(0.0, e.client)))
-        self.gate.value(self.gripper, D, lambda e: self._grip(e.target.value, e.client))
-        self.gate.value(self.jog_step, D, lambda e: None)
+        gate.button(self.take_button, D, lambda _: self.take_over())
+        gate.button(self.back_button, D, lambda e: self.hand_back())
+        gate.button(self.open_button, D, lambda e: self._grip(100.0, e.client))
+        gate.button(self.close_button, D, lambda e: self._grip(0.0, e.client))
+        gate.value(self.gripper, D, self._gripper_moved)
+        gate.value(self.jog_step, D)
         for label, key, direction in JOG_KEYS:
             cmd = gui.add_command(label, hotkey=key, description="Teleop: move the gripper")
-            cmd.on_trigger(drive(D, self._jog_cb(np.array(direction))))
+            cmd.on_trigger(gate.on(D, self._jog_cb(np.array(direction))))
         for label, key, value in (("Open gripper", "O", 100.0), ("Close gripper", "C", 0.0)):
             cmd = gui.add_command(label, hotkey=key, description="Teleop gripper")
-            cmd.on_trigger(drive(D, lambda e, v=value: self._grip(v, e.client)))
+            cmd.on_trigger(gate.on(D, lambda e, v=value: self._grip(v, e.client)))
 
     # ---- actions ---------------------------------------------------------------------------------
     @property
@@ -131,45 +145,64 @@ class TeleopPanel:
         try:
             text = self.runtime.run(text)
         except (InstructionRefused, ValueError) as e:
-            self.message.content = f"**Not handed back:** {e}"
+            self.message.content = f"**Not handed back:** {md_escape(e)}"
             self._notify("warning", f"hand back refused: {e}")
             return
         self.driver.release()
         self.sim.set_driver(self.runtime.driver)
-        self.message.content = f"**Policy has control:** {text}"
+        self.message.content = f"**Policy has control:** {md_escape(text)}"
 
     def _grip(self, value: float, client: viser.ClientHandle | None) -> None:
         if client is None:  # set from Python, not by a person
             return
         self.take_over()
-        self.driver.set_gripper(float(value))
+        self.driver.set_gripper(finite_in(value, 0.0, 100.0))
+
+    def _gripper_moved(self, event: viser.GuiEvent) -> None:
+        try:
+            value = finite_in(self.gate.read(self.gripper), 0.0, 100.0)
+        except Refused as e:
+            self.gate.tell(event.client_id, f"{self.gripper.label}: {e.reason}")
+            return
+        self._grip(value, event.client)
 
     def _jog_cb(self, direction: np.ndarray) -> Callable[[viser.CommandEvent], None]:
         def cb(event: viser.CommandEvent) -> None:
+            step_mm = finite_in(self.gate.read(self.jog_step), *JOG_STEP_MM)
             self.take_over()
-            self.driver.jog(direction * 1e-3 * float(self.jog_step.value))
+            self.driver.jog(direction * 1e-3 * step_mm)
 
         return cb
 
     async def _on_gizmo(self, event: viser.TransformControlsEvent) -> None:
         """Ordered by viser (async): record the pose only; never block the event loop."""
         try:
-            if self.dragging and event.client_id != self._drag_client:
-                return  # one hand on the gizmo at a time
-            if event.phase == "start":
-                if not self.gate.allows(event.client_id, Right.DRIVE):
+            cid = event.client_id
+            with self._drag_lock:
+                if self.dragging and cid != self._drag_client:
+                    return  # one hand on the gizmo at a time
+                if cid is not None and self.gate.verdict(cid, Right.DRIVE) is not True:
+                    if self.dragging:  # the seat went elsewhere mid-drag
+                        self._drop_locked()
+                    self.gate.allows(cid, Right.DRIVE)  # tells the browser why
                     return  # the refresh loop puts the gizmo back at the gripper
-                self.dragging = True
-                self.drags += 1
-                self._drag_client = event.client_id
+                if event.phase == "start":
+                    self.dragging = True
+                    self.drags += 1
+                    self._drag_client = cid
+                if not self.dragging:
+                    return  # a refused drag, or a late update after the drag was dropped
+                pose = (np.array(event.target.position), np.array(event.target.wxyz))
+            if event.phase == "start":
                 self.take_over()
-            if not self.dragging:
-                return  # a refused drag, or a late update after the drag was dropped
-            self.driver.set_target(np.array(event.target.position), np.array(event.target.wxyz))
-            if event.phase == "end":
-                self.driver.end_drag()
-                self.dragging = False
-                self._drag_client = None
+            with self._drag_lock:
+                if not self.dragging or self._drag_client != cid:
+                    return  # dropped meanwhile (seat change, disconnect)
+                self.driver.set_target(*pose)
+                if event.phase == "end":
+                    self.driver.end_drag()
+                    self.dragging = False
+                    self._drag_client = None
         except Exception as e:
             log.exception("teleop gizmo update failed")
             self._notify("error", f"teleop: {e}")
@@ -179,10 +212,22 @@ class TeleopPanel:
         if client.client_id == self._drag_client:
             self.drop_drag()
 
+    def _on_seat_change(self, old: int | None, new: int | None) -> None:
+        """The driving seat changed: a drag by a browser that may no longer drive is dropped."""
+        holder = self._drag_client
+        if holder is not None and self.gate.verdict(holder, Right.DRIVE) is not True:
+            log.info("teleop: browser %s lost the seat mid-drag; the drag is dropped", holder)
+            self.drop_drag()
+
     def drop_drag(self) -> None:
         """End any drag now and stop following its target (the arm holds where it is)."""
+        with self._drag_lock:
+            self._drop_locked()
+
+    def _drop_locked(self) -> None:
         self.dragging = False
         self._drag_client = None
+        self.drops += 1
         self.driver.release()  # never follow a target nobody is holding
 
     # ---- refresh ---------------------------------------------------------------------------------
