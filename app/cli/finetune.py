@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from app.errors import CliError
+from policy.train.recipe import DEFAULT
 
 if TYPE_CHECKING:
     from tqdm import tqdm
@@ -39,12 +40,60 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--policy", default="tiny", help="base: tiny | checkpoint PATH | Hub id (default tiny)"
     )
-    p.add_argument("--steps", type=int, default=200, help="optimizer steps (default 200)")
-    p.add_argument("--batch-size", type=int, default=8, help="batch size (default 8)")
+    p.add_argument(
+        "--steps", type=int, default=DEFAULT.steps, help=f"optimizer steps ({DEFAULT.steps})"
+    )
+    p.add_argument(
+        "--batch-size", type=int, default=DEFAULT.batch_size, help=f"({DEFAULT.batch_size})"
+    )
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="new run directory")
     p.add_argument("--save-freq", type=int, default=0, help="steps between checkpoints (0: ~4)")
-    p.add_argument("--device", default="cpu", help="torch device for training (default cpu)")
+    p.add_argument(
+        "--device", default=None, help="torch device (default: cuda when available, else cpu)"
+    )
+    p.add_argument(
+        "--num-processes",
+        type=int,
+        default=None,
+        metavar="N",
+        help="run lerobot-train under `accelerate launch` with N processes (one per GPU)",
+    )
+    p.add_argument(
+        "--eval-freq",
+        type=int,
+        default=0,
+        metavar="N",
+        help="every N steps, lerobot-train evaluates the policy in our sim (0: never)",
+    )
+    p.add_argument("--eval-episodes", type=int, default=5, help="episodes per evaluation")
+    p.add_argument(
+        "--eval-task", default=None, help="task spec to evaluate (default: the demos' task)"
+    )
     p.set_defaults(func=run)
+
+
+def _default_device() -> str:
+    import torch
+
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def _demo_task(datasets: list[Path]) -> str:
+    """The task spec the first dataset's first instruction asks for, e.g. `pick_place(red)`."""
+    from policy.data.store import list_datasets
+    from policy.expert.instructions import InstructionError, parse_instruction
+
+    root = datasets[0]
+    found = [d for d in list_datasets(root.parent) if d.name == root.name]
+    tasks = found[0].tasks if found else ()
+    for text in tasks:
+        try:
+            return str(parse_instruction(text))
+        except InstructionError:
+            continue
+    raise CliError(
+        f"cannot tell which task {root} demonstrates ({list(tasks)[:3]}); give --eval-task"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -53,6 +102,7 @@ def run(args: argparse.Namespace) -> int:
     from policy.smolvla.checkpoint import CheckpointError, CheckpointMismatch
     from policy.train.job import FinetuneError, FinetuneJob, FinetuneRequest
 
+    task = args.eval_task or (_demo_task(args.dataset) if args.eval_freq else None)
     try:
         request = FinetuneRequest(
             datasets=tuple(args.dataset),
@@ -61,12 +111,18 @@ def run(args: argparse.Namespace) -> int:
             batch_size=args.batch_size,
             out_dir=args.out,
             save_freq=args.save_freq,
-            device=args.device,
+            device=args.device or _default_device(),
+            num_processes=args.num_processes,
+            eval_freq=args.eval_freq,
+            eval_episodes=args.eval_episodes,
+            eval_task=task,
         )
         job = FinetuneJob(request)
         job.start()
     except (FinetuneError, CheckpointError, CheckpointMismatch) as e:
         raise CliError(str(e)) from None
+    wall = DEFAULT.expected_wall_s(args.steps, args.batch_size)
+    print(f"expected wall time on a quiet 2-core CPU: about {wall / 60:.0f} min", file=sys.stderr)
     bar = tqdm(total=args.steps, desc="finetune", unit="step", file=sys.stderr)
     try:
         while not (p := job.progress()).finished:
@@ -77,6 +133,8 @@ def run(args: argparse.Namespace) -> int:
         p = job.cancel()
     _update(bar, p)
     bar.close()
+    for step, rate in p.success:
+        print(f"in-sim success at step {step}: {rate:.0%} ({args.eval_episodes} episodes)")
     if p.state == "done":
         print(f"done: {p.step} steps, final loss {p.loss[-1][1] if p.loss else float('nan'):.4f}")
         print(f"checkpoint: {p.checkpoint}")
@@ -98,5 +156,9 @@ def _update(bar: tqdm, p: FinetuneProgress) -> None:
         post["loss"] = f"{p.loss[-1][1]:.4f}"
     if p.eta_s is not None:
         post["eta"] = f"{p.eta_s:.0f}s"
+    if p.success:
+        post["success"] = f"{p.success[-1][1]:.0%}@{p.success[-1][0]}"
+    if p.evaluating:
+        post["state"] = "evaluating in the sim"
     bar.set_postfix(post)
     bar.refresh()

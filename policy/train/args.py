@@ -2,7 +2,8 @@
 
 `tiny` trains SmolVLA from scratch on the locally built tiny SmolVLM (`--policy.type=smolvla
 --policy.vlm_model_name=DIR --policy.load_vlm_weights=false` plus the tiny shapes of
-`policy.smolvla.offline`); a checkpoint PATH or a Hub id uses `--policy.path`.
+`policy.smolvla.offline`) and the recipe's settings (`policy.train.recipe`); a checkpoint PATH
+or a Hub id uses `--policy.path` and keeps the settings it was trained with.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from safetensors.numpy import load_file
 from policy.features import ACTION, STATE
 from policy.smolvla.checkpoint import CheckpointMismatch, is_hub_id, read_config, resolve_checkpoint
 from policy.smolvla.offline import POLICY_SETTINGS, SIZES, build_smolvlm_dir
+from policy.train.recipe import DEFAULT
 
 
 def base_args(policy: str, device: str, cache_dir: Path | None) -> list[str]:
@@ -31,6 +33,7 @@ def base_args(policy: str, device: str, cache_dir: Path | None) -> list[str]:
             "--policy.load_vlm_weights=false",
             f"--policy.resize_imgs_with_padding=[{res},{res}]",
             *settings,
+            *DEFAULT.policy_args(),  # from scratch: the recipe (policy.train.recipe)
             *common,
         ]
     if is_hub_id(policy):

@@ -17,9 +17,7 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import subprocess
-import sys
 import threading
 import time
 from collections import deque
@@ -47,9 +45,8 @@ from policy.train.data import (
     repair_last_link,
 )
 from policy.train.lock import FinetuneBusy, FinetuneLock, finetune_running, signal_group
+from policy.train.trainer import ENV_TYPE, parse_eval, parse_step, trainer_command
 
-STEP_LINE: Final = re.compile(r"\bstep:(\d+(?:\.\d+)?)([KMBT]?)\b.*?\bloss:(\S+)")
-SUFFIX: Final = {"": 1, "K": 1_000, "M": 1_000_000, "B": 10**9, "T": 10**12}
 STATES: Final = ("idle", "preparing", "running", "done", "failed", "cancelled")
 
 
@@ -67,6 +64,15 @@ class FinetuneRequest:
     log_freq: int = 1  # [steps] between log lines (each gives a loss point)
     device: str = "cpu"
     cache_dir: Path | None = None  # where the tiny SmolVLM dir is built
+    #: In-sim success while training: every `eval_freq` steps (0 = never) lerobot-train runs
+    #: `eval_episodes` seeded episodes of `eval_task` (a task spec, e.g. `pick_place(red)`)
+    #: in our env plugin, from seed `eval_seed` on (held out: the demos use low seeds).
+    eval_freq: int = 0
+    eval_episodes: int = 5
+    eval_task: str | None = None
+    eval_seed: int = 1000
+    num_processes: int | None = None  # `accelerate launch` with this many processes (GPUs)
+    extra_args: tuple[str, ...] = ()  # more `--policy.*` settings (the recipe)
 
     def __post_init__(self) -> None:
         if self.steps <= 0 or self.batch_size <= 0:
@@ -75,6 +81,13 @@ class FinetuneRequest:
             )
         if self.save_freq < 0 or self.log_freq <= 0:
             raise FinetuneError(f"bad save_freq {self.save_freq} / log_freq {self.log_freq}")
+        if self.eval_freq < 0 or self.eval_episodes < 1 or (self.num_processes or 1) < 1:
+            raise FinetuneError(
+                f"eval_freq must be >= 0 and eval_episodes, num_processes >= 1; got "
+                f"{self.eval_freq}, {self.eval_episodes}, {self.num_processes}"
+            )
+        if self.eval_freq and self.eval_task is None:
+            raise FinetuneError("an in-training evaluation needs a task, e.g. pick_place(red)")
 
     @property
     def checkpoint_every(self) -> int:
@@ -94,29 +107,26 @@ class FinetuneProgress:
     log_tail: tuple[str, ...]
     checkpoint: Path | None  # newest complete pretrained_model dir, once there is one
     error: str | None = None
+    success: tuple[tuple[int, float], ...] = ()  # (step, in-sim success rate 0..1) points
+    evaluating: bool = False  # lerobot-train is running its sim evaluation now
 
     @property
     def finished(self) -> bool:
         return self.state in ("done", "failed", "cancelled")
 
 
-def parse_step(line: str) -> tuple[int, float] | None:
-    """(step, loss) from a lerobot-train metrics line, else None."""
-    m = STEP_LINE.search(line)
-    if m is None:
-        return None
-    try:
-        return int(float(m.group(1)) * SUFFIX[m.group(2)]), float(m.group(3))
-    except ValueError:
-        return None
-
-
-def trainer_command() -> list[str]:
-    """`lerobot-train` of this interpreter's environment."""
-    script = Path(sys.executable).with_name("lerobot-train")
-    if script.is_file():
-        return [str(script)]
-    return [sys.executable, "-m", "lerobot.scripts.lerobot_train"]
+def eval_args(req: FinetuneRequest) -> list[str]:
+    """lerobot-train's periodic evaluation in our sim (`--env.type=so100_tabletop`)."""
+    if not req.eval_freq:
+        return []
+    return [
+        f"--env.type={ENV_TYPE}",
+        f"--env.task={req.eval_task}",
+        f"--env_eval_freq={req.eval_freq}",
+        f"--eval.n_episodes={req.eval_episodes}",
+        "--eval.batch_size=1",
+        f"--seed={req.eval_seed}",
+    ]
 
 
 @dataclass
@@ -128,6 +138,8 @@ class _Live:
     last: tuple[int, float] | None = None
     error: str | None = None
     checkpoint: Path | None = None
+    success: list[tuple[int, float]] = field(default_factory=list)
+    eval_step: int | None = None  # the step an evaluation started at, until its result
 
 
 class FinetuneJob:
@@ -142,6 +154,7 @@ class FinetuneJob:
         self._tail: deque[str] = deque(maxlen=40)
         self._mutex = threading.Lock()
         self._proc: subprocess.Popen[str] | None = None
+        self.command: list[str] | None = None  # the lerobot-train command line, once launched
         self._cancel = threading.Event()
         self._thread: threading.Thread | None = None
         self._t0 = 0.0
@@ -225,6 +238,8 @@ class FinetuneJob:
                 log_tail=tuple(self._tail),
                 checkpoint=live.checkpoint,
                 error=live.error,
+                success=tuple(live.success),
+                evaluating=live.eval_step is not None,
             )
 
     # ---- internals ----------------------------------------------------------------------
@@ -246,8 +261,10 @@ class FinetuneJob:
                 self._set(state="cancelled")
                 return
             cmd = [
-                *trainer_command(),
+                *trainer_command(req.num_processes, req.device),
                 *args,
+                *req.extra_args,
+                *eval_args(req),
                 f"--dataset.repo_id=local/{root.name}",
                 f"--dataset.root={root}",
                 "--dataset.video_backend=pyav",
@@ -259,6 +276,7 @@ class FinetuneJob:
                 f"--log_freq={req.log_freq}",
                 "--wandb.enable=false",
             ]
+            self.command = cmd
             self._tail.append("$ " + " ".join(cmd))
             code = self._train(cmd)
             ckpt = repair_last_link(req.out_dir)
@@ -299,6 +317,15 @@ class FinetuneJob:
         for line in proc.stdout:
             line = line.rstrip().split("\r")[-1]  # keep the last of tqdm's redraws
             self._tail.append(line)
+            evaluated = parse_eval(line)
+            if evaluated is not None:
+                with self._mutex:
+                    live = self._live
+                    if evaluated[0] == "start":
+                        live.eval_step = int(evaluated[1])
+                    elif live.eval_step is not None:
+                        live.success.append((live.eval_step, float(evaluated[1])))
+                        live.eval_step = None
             parsed = parse_step(line)
             if parsed is not None:
                 now = time.monotonic()
@@ -319,6 +346,9 @@ __all__ = [
     "FinetuneProgress",
     "FinetuneRequest",
     "NoEpisodesError",
+    "eval_args",
     "finetune_running",
+    "parse_eval",
     "parse_step",
+    "trainer_command",
 ]

@@ -1,0 +1,50 @@
+"""The training recipe `finetune` and the Finetune panel start from: what was measured to make
+a SmolVLA trained here succeed in our sim (benchmarks/README.md, "Learning").
+
+Measured on one demonstration of `pick_place` (seed 0), tiny SmolVLA from scratch, batch 8,
+scored by `eval` on that layout: at lerobot's default lr 1e-4 the policy did not reproduce it
+after 1000 steps (0/1; the gripper stopped 1.8 cm short of the cube), at lr 1e-3 it did after
+750 and 1500 steps (1/1), with lerobot's default freezing (only the action expert and the
+projections train) as with the whole backbone unfrozen, which made no difference there. So the
+recipe changes the learning rate only. Checkpoints keep it in their config, so a finetune from
+one inherits it. On 10 demos (varied layouts) no setting tried here succeeded on held-out
+layouts yet (benchmarks/README.md, "Learning").
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Final
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """Settings of a from-scratch run; times [s] measured on one core of this 2-core VM."""
+
+    steps: int = 1500
+    batch_size: int = 8
+    lr: float = 1e-3  # AdamW; lerobot's cosine schedule with warm-up shrinks to fit `steps`
+    train_backbone: bool = False  # True: unfreeze SigLIP and the SmolLM layers too
+    step_s: float = 0.14  # [s] per step at batch 8, tiny, quiet host (about 7 steps/s)
+    startup_s: float = 20.0  # [s] lerobot-train's start-up before the first step
+
+    def __post_init__(self) -> None:
+        if self.steps < 1 or self.batch_size < 1 or not self.lr > 0:
+            raise ValueError(f"bad recipe {self}")
+
+    def policy_args(self) -> list[str]:
+        """The `--policy.*` arguments of `lerobot-train` for a from-scratch base."""
+        out = [f"--policy.optimizer_lr={self.lr:g}"]
+        if self.train_backbone:
+            out += ["--policy.freeze_vision_encoder=false", "--policy.train_expert_only=false"]
+        return out
+
+    def expected_wall_s(self, steps: int, batch_size: int) -> float:
+        """A rough wall time [s] for `steps` at `batch_size` on this kind of machine (a busy
+        host is 2-5x slower); shown before a run starts."""
+        return self.startup_s + steps * self.step_s * max(1.0, batch_size / self.batch_size)
+
+
+DEFAULT: Final = Recipe()
+
+__all__ = ["DEFAULT", "Recipe"]
