@@ -71,3 +71,20 @@ def test_accelerate_launch_with_one_process_trains_two_steps(tmp_path: Path) -> 
     assert job.command is not None and "accelerate.commands.launch" in job.command
     assert [s for s, _ in p.loss] == [1, 2]
     assert p.checkpoint is not None and (p.checkpoint / "model.safetensors").is_file()
+
+
+@pytest.mark.slow
+def test_a_finetune_with_eval_freq_records_an_evaluation_in_the_sim(tmp_path: Path) -> None:
+    data = write_dataset(tmp_path / "data", "two_eps", episodes=2, ticks=8)
+    req = FinetuneRequest(
+        datasets=(data,), policy="tiny", steps=2, batch_size=2, out_dir=tmp_path / "run",
+        cache_dir=tmp_path / "cache", eval_freq=2, eval_episodes=1, eval_task="pick_place",
+        extra_args=("--env.episode_length=15",),  # 0.5 s of sim: the check, not the skill
+    )  # fmt: skip
+    job = FinetuneJob(req, lock_path=tmp_path / "lock")
+    job.start()
+    p = job.wait(900)
+    assert p.state == "done", (p.error, p.log_tail[-15:])
+    assert len(p.success) == 1 and p.success[0][0] == 2  # lerobot-train's eval, parsed
+    assert 0.0 <= p.success[0][1] <= 1.0 and not p.evaluating
+    assert (tmp_path / "run" / "eval").is_dir()  # its videos, under the run

@@ -72,7 +72,7 @@ class FinetuneRequest:
     eval_task: str | None = None
     eval_seed: int = 1000
     num_processes: int | None = None  # `accelerate launch` with this many processes (GPUs)
-    extra_args: tuple[str, ...] = ()  # more `--policy.*` settings (the recipe)
+    extra_args: tuple[str, ...] = ()  # more lerobot-train arguments, last (e.g. `--env.*`)
 
     def __post_init__(self) -> None:
         if self.steps <= 0 or self.batch_size <= 0:
@@ -263,8 +263,8 @@ class FinetuneJob:
             cmd = [
                 *trainer_command(req.num_processes, req.device),
                 *args,
-                *req.extra_args,
                 *eval_args(req),
+                *req.extra_args,
                 f"--dataset.repo_id=local/{root.name}",
                 f"--dataset.root={root}",
                 "--dataset.video_backend=pyav",
