@@ -4,6 +4,7 @@ clients and origins named with `--allow-origin` are accepted."""
 
 from __future__ import annotations
 
+import logging
 import socket
 from collections.abc import Iterator
 from pathlib import Path
@@ -130,3 +131,26 @@ def test_the_cli_checks_allow_origin(capsys: pytest.CaptureFixture[str]) -> None
     assert main(["serve", "--port", "0", "--allow-origin", "example.org"]) == 2
     err = capsys.readouterr().err
     assert "--allow-origin" in err and "scheme://host" in err
+
+
+def test_undecodable_frames_do_not_fill_the_log(
+    server: viser.ViserServer, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Each undecodable frame ends its sender's connection; the log gets one line, not a
+    traceback per reconnect."""
+    OriginCheck.install(server, bind_host="127.0.0.1")
+    port = server.get_port()
+    caplog.set_level(logging.WARNING, logger="websockets.server")
+    for _ in range(5):
+        ws = connect(
+            f"ws://127.0.0.1:{port}",
+            subprotocols=[f"viser-v{viser.__version__}"],  # type: ignore[list-item]
+        )
+        ws.send(b"\x00\xffnot msgpack")
+        with pytest.raises(ConnectionClosed):
+            while True:
+                ws.recv(timeout=10)
+    records = [r for r in caplog.records if r.name == "websockets.server"]
+    assert len(records) <= 1 and all(r.exc_info is None for r in records), records
+    assert "cannot decode" in caplog.text and "Traceback" not in caplog.text
+    assert handshake(port, None) == "open"  # the server serves on

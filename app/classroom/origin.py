@@ -16,13 +16,15 @@ connection (`_live_connections[client_id]`, with the handshake's `request.header
 no `ClientHandle`, run none of our callbacks and read no message. A refused connection is
 closed (1008), its two entries are removed, and the callback raises `OriginRefused`, which ends
 viser's handler before anything else runs; the websockets library's traceback log line for that
-exception is filtered out (`refused` counts them).
+exception is filtered out (`refused` counts them), and so are the tracebacks of frames viser
+cannot decode (one line per `UNDECODABLE_LOG_S` instead).
 """
 
 from __future__ import annotations
 
 import ipaddress
 import logging
+import time
 from typing import Any, Final
 from urllib.parse import urlsplit
 
@@ -34,6 +36,7 @@ from policy.net import is_loopback
 log = logging.getLogger(__name__)
 
 CLOSE_POLICY_VIOLATION: Final = 1008  # websocket close code
+UNDECODABLE_LOG_S: Final = 10.0  # [s] undecodable frames are logged at most this often
 _DEFAULT_PORTS: Final = {"http": 80, "https": 443, "ws": 80, "wss": 443}
 
 
@@ -96,12 +99,54 @@ def origin_allowed(
     return not loopback_bind or _loopback_name(ours[0])
 
 
-class _DropOwnTraceback(logging.Filter):
-    """websockets logs 'connection handler failed' with a traceback for our `OriginRefused`."""
+class _QuietHandlerErrors(logging.Filter):
+    """websockets logs 'connection handler failed' with a traceback whenever viser's handler
+    ends with an exception: for our `OriginRefused` (dropped: counted in `refused`), and for
+    every frame viser cannot decode (it then closes that connection). A hostile browser could
+    fill the log with those tracebacks by reconnecting; they become one line per
+    `UNDECODABLE_LOG_S`."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._last = -UNDECODABLE_LOG_S
+        self.undecodable = 0
 
     def filter(self, record: logging.LogRecord) -> bool:
         exc = record.exc_info[1] if record.exc_info else None
-        return not isinstance(exc, OriginRefused)
+        if isinstance(exc, OriginRefused):
+            return False
+        if exc is None or not _from_deserialize(exc):
+            return True
+        self.undecodable += 1
+        now = time.monotonic()
+        if now - self._last < UNDECODABLE_LOG_S:
+            return False
+        self._last = now
+        record.msg, record.args = (
+            "a browser sent a frame viser cannot decode (%s); its connection was closed "
+            "(%d so far)",
+            (type(exc).__name__, self.undecodable),
+        )
+        record.exc_info, record.exc_text, record.levelno, record.levelname = (
+            None,
+            None,
+            logging.WARNING,
+            "WARNING",
+        )
+        return True
+
+
+_LOG_FILTER: Final = _QuietHandlerErrors()  # one for the process: it is on a global logger
+
+
+def _from_deserialize(exc: BaseException) -> bool:
+    """True if `exc` was raised inside viser's `Message.deserialize` (a bad frame)."""
+    tb = exc.__traceback__
+    while tb is not None:
+        if tb.tb_frame.f_code.co_name == "deserialize":
+            return True
+        tb = tb.tb_next
+    return False
 
 
 class OriginCheck:
@@ -116,6 +161,7 @@ class OriginCheck:
         self.refused = 0
         self._ws = server._websock_server
         self._logged: set[str] = set()
+        self.log_filter = _LOG_FILTER
 
     @classmethod
     def install(
@@ -125,7 +171,9 @@ class OriginCheck:
         check_pins(server)
         self = cls(server, bind_host, frozenset(normalise_origin(a) for a in allow))
         self._ws._client_connect_cb.insert(0, self._on_connect)
-        logging.getLogger("websockets.server").addFilter(_DropOwnTraceback())
+        logger = logging.getLogger("websockets.server")
+        if self.log_filter not in logger.filters:
+            logger.addFilter(self.log_filter)
         return self
 
     def address(self, client_id: int) -> str | None:
