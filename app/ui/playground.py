@@ -24,6 +24,7 @@ from app.runtime.sim_thread import Reset, SetPaused, SimEvent, SimThread
 from app.runtime.teleop import TeleopDriver
 from app.ui import web_assets
 from app.ui.camera_feed import CameraFeed
+from app.ui.framing import frame_workspace
 from app.ui.panels.control import ControlPanel
 from app.ui.panels.finetune import FinetunePanel
 from app.ui.panels.policy import PolicyPanel
@@ -86,6 +87,7 @@ class Playground:
         self._build_panels()
         self._build_views()
         self._status_loop = RefreshLoop("status-line", 2.0, self._update_status)
+        self.server.on_client_connect(lambda _: self._update_status())  # counted at first paint
 
     def _build_server(self) -> None:
         """The viser server with, before any GUI exists, the Origin check and the inbound
@@ -112,11 +114,7 @@ class Playground:
         # an input nobody registered needs the driving seat; every refusal is told
         self.inbound.allow = self.gate.allow_for(Right.DRIVE)
         self.inbound.on_reject = self.gate.rejected
-        cam = self.server.initial_camera
-        cam.position = (0.75, -0.55, 0.45)  # [m] looking at the workspace from the front right
-        cam.look_at = (0.18, 0.0, 0.05)
-        cam.up = (0.0, 0.0, 1.0)
-        cam.near = 0.01
+        frame_workspace(self.server.initial_camera)  # the arm, cubes, bin and zones fill the view
         self.streamer = SceneStreamer(self.server, self.env.model, self.sim)
 
     def _say(self, level: str, text: str) -> None:
@@ -233,6 +231,8 @@ class Playground:
             order=self.status.order + 0.5,  # each browser's Control folder under the status
             address_of=self.origin.address,
         )
+        view = gui.add_button("Reset view", hint="Your camera back on the workspace")
+        self.gate.button(view, None, self._reset_view)  # each browser its own camera
         reset = gui.add_button("Reset", hint="New seed: cubes placed anew, arm at home")
         self.pause = gui.add_button("Pause", hint="Freeze / resume the physics")
         self.gate.button(reset, Right.TEACH, lambda _: self.reset())
@@ -305,6 +305,11 @@ class Playground:
         paused = not self.sim.stats().paused
         self.sim.submit(SetPaused(paused))
         self.pause.label = "Resume" if paused else "Pause"
+
+    def _reset_view(self, event: viser.GuiEvent) -> None:
+        """Point the clicking browser's camera at the workspace (`app.ui.framing`)."""
+        if event.client is not None:
+            frame_workspace(event.client.camera)
 
     def _show_policy_images(self, images: dict[str, np.ndarray]) -> None:
         """The frames the policy was given, shown instead of rendering the scene again."""

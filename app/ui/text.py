@@ -28,6 +28,7 @@ _CONTROL: Final = re.compile(r"[\x00-\x1f\x7f-\x9f\u200e\u200f\u202a-\u202e\u206
 _MD_INLINE: Final = re.compile(r"([\\`*_\[\]|~$#])")
 _MD_LEADING: Final = re.compile(r"^(\s*(?:\d+)?)([-+.)])")  # a list item
 _AUTOLINK: Final = re.compile(r"(?<=:)//|(?<=www)\.", re.IGNORECASE)
+_EMPHASIS: Final = re.compile(r"\*\*|`")  # markdown our messages use, shown raw in a toast
 _HTML: Final = {"&": "&amp;", "<": "&lt;", ">": "&gt;"}
 
 
@@ -46,8 +47,10 @@ def md_escape(text: object, max_chars: int = ECHO_MAX_CHARS) -> str:
 
 
 def plain(text: object, max_chars: int = ECHO_MAX_CHARS) -> str:
-    """`text` for a notification's title or body (shown as text by the client)."""
+    """`text` for a notification's title or body (shown as text by the client): our own
+    markdown emphasis (`**Saved**`, backticks) is dropped, since the toast would show it raw."""
     s = _CONTROL.sub(" ", str(text)).replace("<", "‹").replace(">", "›")
+    s = _EMPHASIS.sub("", s)
     return _cap(s, max_chars)
 
 

@@ -35,14 +35,18 @@ log = logging.getLogger(__name__)
 
 GIZMO = "/teleop/target"
 #: (label, hotkey, unit direction) of the keyboard jog commands, world frame.
+#: (label, hotkey, unit direction) of the keyboard jog commands, world frame. Not W/A/S/D/Q/E
+#: or the arrows: viser's client flies its camera with those (CameraControls.tsx).
 JOG_KEYS = (
-    ("Jog +x (forward)", "W", (1.0, 0.0, 0.0)),
-    ("Jog -x (back)", "S", (-1.0, 0.0, 0.0)),
-    ("Jog +y (left)", "A", (0.0, 1.0, 0.0)),
-    ("Jog -y (right)", "D", (0.0, -1.0, 0.0)),
-    ("Jog +z (up)", "E", (0.0, 0.0, 1.0)),
-    ("Jog -z (down)", "Q", (0.0, 0.0, -1.0)),
+    ("Jog +x (forward)", "I", (1.0, 0.0, 0.0)),
+    ("Jog -x (back)", "K", (-1.0, 0.0, 0.0)),
+    ("Jog +y (left)", "J", (0.0, 1.0, 0.0)),
+    ("Jog -y (right)", "L", (0.0, -1.0, 0.0)),
+    ("Jog +z (up)", "R", (0.0, 0.0, 1.0)),
+    ("Jog -z (down)", "F", (0.0, 0.0, -1.0)),
 )
+#: The keys viser's client moves its camera with (`event.code`s): jog keys must avoid them.
+VISER_CAMERA_KEYS = frozenset("WASDQE") | {"ArrowUp", "ArrowDown", "ArrowLeft", "ArrowRight"}
 
 
 class TcpFK:
