@@ -29,16 +29,25 @@ from app.classroom.checks import finite_in
 from app.classroom.gate import EVERYONE, Gate
 from app.classroom.roles import Right
 from app.limits import BATCH_SIZE_MAX, EVAL_EPISODES_MAX, FINETUNE_STEPS_MAX, LOSS_PLOT_POINTS
-from app.runtime.catalog import RUNS_DIR, find_checkpoints, policy_choices, quick_eval
+from app.runtime.catalog import (
+    RUNS_DIR,
+    find_checkpoints,
+    policy_choices,
+    quick_eval,
+    task_for_instruction,
+)
 from app.runtime.policies import load_policy
 from app.runtime.policy_runtime import PolicyRuntime
 from app.ui.text import md_escape
 from policy.net import hub_offline
+from policy.train.recipe import DEFAULT as RECIPE
 
 if TYPE_CHECKING:
     from policy.train.job import FinetuneJob, FinetuneProgress
 
 log = logging.getLogger(__name__)
+
+PANEL_EVAL_EPISODES: Final = 3  # seeded sim episodes per in-training evaluation
 
 TINY: Final = "tiny (offline, from scratch)"
 HUB_BASE: Final = "lerobot/smolvla_base"
@@ -77,7 +86,7 @@ class FinetunePanel:
         self._bases: dict[str, str] = {}
         self._policies: dict[str, str] = {}
         self._busy = threading.Lock()  # one load / eval at a time
-        self._loss_sent = -1  # loss points in the plot the browsers have
+        self._loss_sent: tuple[int, int] = (-1, -1)  # (loss, success) points sent
         self._build()
         self.refresh()
 
@@ -87,23 +96,39 @@ class FinetunePanel:
         with gui.add_folder("Finetune"):
             self._ds_folder = gui.add_folder("Datasets")
             self.base = gui.add_dropdown("Base", (TINY,))
-            self.steps = gui.add_number("Steps", 200, min=1, max=FINETUNE_STEPS_MAX, step=1)
-            self.batch = gui.add_number("Batch size", 8, min=1, max=BATCH_SIZE_MAX, step=1)
+            self.steps = gui.add_number(
+                "Steps", RECIPE.steps, min=1, max=FINETUNE_STEPS_MAX, step=1
+            )
+            self.batch = gui.add_number(
+                "Batch size", RECIPE.batch_size, min=1, max=BATCH_SIZE_MAX, step=1
+            )
+            self.eval_every = gui.add_number(
+                "Sim eval every", RECIPE.steps // 3, min=0, max=FINETUNE_STEPS_MAX, step=1,
+                hint="Steps between in-sim evaluations while training (0: none)",
+            )  # fmt: skip
+            self.expected = gui.add_markdown(self._expected_text(RECIPE.steps, RECIPE.batch_size))
             self.start_button = gui.add_button("Start finetune", color="green")
             self.cancel_button = gui.add_button("Cancel", color="red", disabled=True)
             self.refresh_button = gui.add_button("Refresh lists")
             self.bar = gui.add_progress_bar(0.0)
             self.status = gui.add_markdown("No finetune yet.")
             self.plot = gui.add_uplot(
-                data=(np.zeros(1), np.zeros(1)),
+                data=(np.zeros(1), np.zeros(1), np.full(1, np.nan)),
                 series=(
                     viser.uplot.Series(label="step"),
                     viser.uplot.Series(label="loss", stroke="#e8641a", width=2),
+                    viser.uplot.Series(
+                        label="sim success [%]", stroke="#2a9d3a", width=2, scale="pct",
+                        points={"show": True, "size": 7}, spanGaps=True,
+                    ),
                 ),
-                scales={"x": viser.uplot.Scale(time=False, auto=True)},
-                title="training loss",
+                scales={
+                    "x": viser.uplot.Scale(time=False, auto=True),
+                    "pct": viser.uplot.Scale(auto=False, range=(0.0, 100.0)),
+                },
+                title="training loss and in-sim success",
                 aspect=2.0,
-            )
+            )  # fmt: skip
             with gui.add_folder("Log", expand_by_default=False):
                 self.log_tail = gui.add_markdown("")
         with gui.add_folder("Policy"):
@@ -115,8 +140,10 @@ class FinetunePanel:
             self.eval_button = gui.add_button("Quick evaluation")
             self.eval_result = gui.add_markdown("")
         teach, gate = Right.TEACH, self.gate
-        for handle in (self.base, self.steps, self.batch, self.policy, self.eval_episodes):
+        for handle in (self.base, self.policy, self.eval_episodes, self.eval_every):
             gate.value(handle, teach)
+        for handle in (self.steps, self.batch):  # the expected time follows the settings
+            gate.value(handle, teach, lambda _: self._update_expected())
         gate.button(self.start_button, teach, lambda _: self._start(), action="finetune")
         gate.button(self.cancel_button, teach, lambda _: self._cancel())
         gate.button(self.refresh_button, EVERYONE, lambda _: self.refresh(), action="refresh")
@@ -195,6 +222,7 @@ class FinetunePanel:
                 steps=int(finite_in(self.gate.read(self.steps), 1, FINETUNE_STEPS_MAX)),
                 batch_size=int(finite_in(self.gate.read(self.batch), 1, BATCH_SIZE_MAX)),
                 out_dir=out,
+                **self._eval_settings(names[0]),
             )
             job = FinetuneJob(request)
             job.start()
@@ -203,12 +231,38 @@ class FinetunePanel:
             self._notify("error", f"Finetune not started: {e}")
             return
         self.job, self._task_text = job, self._ds_tasks.get(names[0], ("",))[0]
-        self._loss_sent = -1
+        self._loss_sent: tuple[int, int] = (-1, -1)
         self.start_button.disabled, self.cancel_button.disabled = True, False
         self._notify("info", f"Finetune started: {len(names)} dataset(s), {request.steps} steps")
         threading.Thread(
             target=self._watch, args=(job,), name="finetune-watch", daemon=True
         ).start()
+
+    def _expected_text(self, steps: int, batch: int) -> str:
+        minutes = RECIPE.expected_wall_s(steps, batch) / 60
+        return f"expected: about {minutes:.0f} min on a quiet 2-core CPU (plus sim evaluations)"
+
+    def _update_expected(self) -> None:
+        try:
+            steps = int(finite_in(self.gate.read(self.steps), 1, FINETUNE_STEPS_MAX))
+            batch = int(finite_in(self.gate.read(self.batch), 1, BATCH_SIZE_MAX))
+        except ValueError:
+            return
+        self.expected.content = self._expected_text(steps, batch)
+
+    def _eval_settings(self, dataset: str) -> dict[str, object]:
+        """In-sim evaluation while training: on the task the first dataset demonstrates."""
+        every = int(finite_in(self.gate.read(self.eval_every), 0, FINETUNE_STEPS_MAX))
+        task = None
+        for text in self._ds_tasks.get(dataset, ()):
+            try:
+                task = task_for_instruction(text)
+                break
+            except ValueError:
+                continue
+        if not every or task is None:
+            return {}
+        return {"eval_freq": every, "eval_episodes": PANEL_EVAL_EPISODES, "eval_task": task}
 
     def _cancel(self) -> None:
         if self.job is not None:
@@ -243,12 +297,21 @@ class FinetunePanel:
         self.status.content = (
             f"**{p.state}**: step {p.step} / {p.total}{loss}{eta} ({p.elapsed_s:.0f} s)"
         )
-        if p.loss and len(p.loss) != self._loss_sent:  # only new points are worth sending
+        if p.success:
+            last_step, rate = p.success[-1]
+            self.status.content += f" · sim success {100 * rate:.0f}% at step {last_step}"
+        if p.evaluating:
+            self.status.content += " · evaluating in the sim..."
+        sent = (len(p.loss), len(p.success))
+        if p.loss and sent != self._loss_sent:  # only new points are worth sending
             pts = np.asarray(p.loss, float)  # (n, 2) step, loss
             if len(pts) > LOSS_PLOT_POINTS:  # bounded: evenly spaced, first and newest kept
                 pts = pts[np.unique(np.linspace(0, len(pts) - 1, LOSS_PLOT_POINTS).astype(int))]
-            self.plot.data = (pts[:, 0].copy(), pts[:, 1].copy())
-            self._loss_sent = len(p.loss)
+            success = np.full(len(pts), np.nan)  # [%] at the loss point nearest each eval
+            for step, rate in p.success:
+                success[int(np.argmin(np.abs(pts[:, 0] - step)))] = 100.0 * rate
+            self.plot.data = (pts[:, 0].copy(), pts[:, 1].copy(), success)
+            self._loss_sent = sent
         tail = "  \n".join(md_escape(line[-160:]) for line in p.log_tail[-12:])
         self.log_tail.content = tail
 
