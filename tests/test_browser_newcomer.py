@@ -89,3 +89,13 @@ def test_a_saved_episode_appears_in_the_finetune_datasets(
         wait_until(progress, 300, "the save")
         assert any("rendering" in m and "frames" in m for m in seen)  # the phase was shown
         wait_until(lambda: "newcomer (1 ep)" in page.inner_text("body"), 30, "the dataset box")
+
+
+def test_the_queue_plot_has_its_size_at_first_paint(playground: Playground) -> None:
+    with browser_page(playground.url) as page:
+        page.wait_for_selector(".uplot canvas", timeout=60_000)
+        sizes = page.evaluate(
+            "() => [...document.querySelectorAll('.uplot canvas')].map(c => {"
+            " const r = c.getBoundingClientRect(); return [r.width, r.height]; })"
+        )
+        assert sizes and all(w > 200 and h > 80 for w, h in sizes), sizes  # not a thin column
