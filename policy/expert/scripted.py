@@ -215,8 +215,7 @@ class ScriptedExpert:
         horizon: int,
     ) -> None:
         """Pick cube `color` from where the path ends, then place it, predicting the grasp
-        (`retreat`: rise after the release); stops early once the path is longer than
-        `horizon` [ticks]."""
+        (`retreat`: rise after the release), until the path outlasts `horizon` [ticks]."""
         if covers(path, horizon):
             return
         cube = cubes[color]
@@ -394,8 +393,7 @@ class ScriptedExpert:
 
 
 def covers(path: JointPath, horizon: int) -> bool:
-    """The path is longer than `horizon` [ticks] (a chunk, or a chunk past the queued
-    actions): planning further would not change the chunk."""
+    """The path outlasts `horizon` [ticks]: planning further would not change the chunk."""
     return path.duration_s * CONTROL_HZ > horizon
 
 
