@@ -162,7 +162,7 @@ def test_the_loss_plot_is_sent_when_it_grows_and_bounded(data: Path) -> None:
         time.sleep(0.5)
         updates = plot_updates()
         assert len(updates) == 2
-        steps, losses = panel.plot.data  # what that second update carried
+        steps, losses, *_ = panel.plot.data  # what that second update carried
         assert len(steps) == len(losses) <= LOSS_PLOT_POINTS
         assert steps[0] == 0 and steps[-1] == 19_999  # the first and the newest point kept
         client.close()
