@@ -123,16 +123,16 @@ def test_a_spectators_drag_moves_nothing(tmp_path) -> None:
             return [phase for phase, _, _ in events]
 
         try:
-            _wait(lambda: "end" in phases(), 60, "the spectator's drag to reach the server")
+            # the rights are checked before viser sees a message: the spectator's drag is
+            # refused at the inbound filter (counted there) and never reaches the gizmo
+            _wait(lambda: app.inbound.rejections["rights"] >= 20, 60, "the drag to be refused")
             ticks = teleop.ticks_run
             _wait(lambda: teleop.ticks_run > ticks + 15, 30, "the ticks after the drop pose")
-            first = events[: phases().index("end") + 1]  # the first drag, start to end
-            (client,) = {c for _, c, _ in first}
-            updates = [p for phase, _, p in first if phase == "update"]
-            assert first[0][0] == "start" and len(updates) >= 20, phases()[:5]
-            assert max(np.linalg.norm(p - pos) for p in updates) > 0.02  # it dragged away
+            assert phases() == []  # no drag phase got past the filter
             watching = "You are watching; nobody is driving. Press 'Request control' first."
-            assert (client, watching) in told, told
+            clients = {c for c, text in told if text == watching}
+            assert len(clients) == 1, told  # that browser was told why
+            (client,) = clients
             assert panel.drags == 0 and teleop.status().applied_seq == 0  # no target, ever
             assert moved() < 0.005, moved()  # [m]
             # positive control: the same browser with the seat; its next drag starts at 8 s

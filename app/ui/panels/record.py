@@ -254,7 +254,7 @@ class RecordPanel:
         if job is not None and self.progress.visible:
             self.progress.value = 100.0 * job.progress
             if not job.done.is_set():
-                self.message.content = f"**Saving** to `{md_escape(job.dataset)}`: {job.describe()}"
+                self.message.content = f"**Saving** to {md_escape(job.dataset)}: {job.describe()}"
             if job.done.is_set():
                 self.progress.visible = False
                 if job.error is not None:
