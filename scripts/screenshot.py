@@ -5,8 +5,8 @@ screenshot is what a second (watching) browser sees. `--policy tiny` (or a check
 SmolVLA once its fast path serves: the counters say which path and threads, the Cameras panel
 shows the frames the policy was given.
 
-Run: `.venv/bin/python scripts/screenshot.py [--out docs/screenshot.png] [--classroom]
-[--policy tiny --latency 0]`.
+Run: `.venv/bin/python scripts/screenshot.py [--out docs/screenshot.png] [--classroom |
+--first-load | --teleop] [--policy tiny --latency 0]`.
 """
 
 from __future__ import annotations
@@ -55,6 +55,34 @@ def classroom(args: argparse.Namespace) -> None:
         app.stop()
 
 
+def first_load(args: argparse.Namespace) -> None:
+    """What a newcomer sees first: the page as it opens, nothing clicked."""
+    app = Playground(ServeConfig(port=0, seed=3))
+    app.start()
+    try:
+        with browser_page(f"http://127.0.0.1:{app.port}", 1400, 900) as page:
+            save(page, args)
+    finally:
+        app.stop()
+
+
+def teleop(args: argparse.Namespace) -> None:
+    """A teleop session: Take over, then the jog keys (R up, I forward) move the gripper."""
+    app = Playground(ServeConfig(port=0, seed=3))
+    app.start()
+    try:
+        with browser_page(f"http://127.0.0.1:{app.port}", 1400, 900) as page:
+            time.sleep(3)
+            page.get_by_role("button", name="Take over").click()
+            page.mouse.click(400, 450)  # focus the 3D view for the hotkeys
+            for key in "rrrriiii":
+                page.keyboard.press(key)
+                time.sleep(0.4)
+            save(page, args)
+    finally:
+        app.stop()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("docs/screenshot.png"))
@@ -62,11 +90,15 @@ def main() -> None:
     ap.add_argument("--latency", type=float, default=0.5, help="added latency [s] per chunk")
     ap.add_argument("--wait", type=float, default=2.0, help="seconds after Run")
     ap.add_argument("--classroom", action="store_true", help="a watching browser, roles on")
+    ap.add_argument("--first-load", action="store_true", help="the page as it opens")
+    ap.add_argument("--teleop", action="store_true", help="Take over and jog with the keys")
     ap.add_argument("--policy", default="scripted", help="scripted, tiny or a checkpoint")
     args = ap.parse_args()
-    if args.classroom:
-        classroom(args)
-        return
+    for flag, shot in ((args.classroom, classroom), (args.first_load, first_load),
+                       (args.teleop, teleop)):  # fmt: skip
+        if flag:
+            shot(args)
+            return
     app = Playground(ServeConfig(port=0, seed=3, policy=args.policy))
     app.start()
     try:
