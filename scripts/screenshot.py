@@ -12,8 +12,10 @@ Run: `.venv/bin/python scripts/screenshot.py [--out docs/screenshot.png] [--clas
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -55,32 +57,34 @@ def classroom(args: argparse.Namespace) -> None:
         app.stop()
 
 
-def first_load(args: argparse.Namespace) -> None:
-    """What a newcomer sees first: the page as it opens, nothing clicked."""
+@contextlib.contextmanager
+def one_page() -> Iterator[Any]:
+    """A default playground (seed 3) and one Chromium page on it; both closed afterwards."""
     app = Playground(ServeConfig(port=0, seed=3))
     app.start()
     try:
         with browser_page(f"http://127.0.0.1:{app.port}", 1400, 900) as page:
-            save(page, args)
+            yield page
     finally:
         app.stop()
+
+
+def first_load(args: argparse.Namespace) -> None:
+    """What a newcomer sees first: the page as it opens, nothing clicked."""
+    with one_page() as page:
+        save(page, args)
 
 
 def teleop(args: argparse.Namespace) -> None:
     """A teleop session: Take over, then the jog keys (R up, I forward) move the gripper."""
-    app = Playground(ServeConfig(port=0, seed=3))
-    app.start()
-    try:
-        with browser_page(f"http://127.0.0.1:{app.port}", 1400, 900) as page:
-            time.sleep(3)
-            page.get_by_role("button", name="Take over").click()
-            page.mouse.click(400, 450)  # focus the 3D view for the hotkeys
-            for key in "rrrriiii":
-                page.keyboard.press(key)
-                time.sleep(0.4)
-            save(page, args)
-    finally:
-        app.stop()
+    with one_page() as page:
+        time.sleep(3)
+        page.get_by_role("button", name="Take over").click()
+        page.mouse.click(400, 450)  # focus the 3D view for the hotkeys
+        for key in "rrrriiii":
+            page.keyboard.press(key)
+            time.sleep(0.4)
+        save(page, args)
 
 
 def main() -> None:

@@ -34,6 +34,21 @@ def playground(tmp_path: Path) -> Iterator:
 
 
 @pytest.fixture
+def classroom(tmp_path: Path, request: pytest.FixtureRequest) -> Iterator:
+    """A running playground with roles on: the teacher passcode is the test module's
+    `PASSCODE`."""
+    from app.ui.playground import Playground, ServeConfig
+
+    passcode = request.module.PASSCODE
+    app = Playground(ServeConfig(port=0, data_dir=tmp_path / "data", teacher_passcode=passcode))
+    app.start()
+    try:
+        yield app
+    finally:
+        app.stop()
+
+
+@pytest.fixture
 def chromium() -> None:
     from tests.browser import CHROMIUM, chromium_available
 

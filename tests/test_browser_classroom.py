@@ -8,13 +8,12 @@ from __future__ import annotations
 import dataclasses
 import re
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from app.ui.playground import Playground, ServeConfig
+from app.ui.playground import Playground
 from tests.browser import (
     browser_pages,
     close_notifications,
@@ -26,16 +25,6 @@ from tests.browser import (
 pytestmark = [pytest.mark.browser, pytest.mark.usefixtures("chromium")]
 PASSCODE = "4321"
 JAW = "/world/so100.Fixed_Jaw"
-
-
-@pytest.fixture
-def classroom(tmp_path: Path) -> Iterator[Playground]:
-    app = Playground(ServeConfig(port=0, data_dir=tmp_path / "data", teacher_passcode=PASSCODE))
-    app.start()
-    try:
-        yield app
-    finally:
-        app.stop()
 
 
 def me(page) -> tuple[int, str] | None:

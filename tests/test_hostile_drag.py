@@ -6,27 +6,15 @@ the arm holds, and the old driver's further drag updates are refused before vise
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from app.ui.panels.teleop import GIZMO
-from app.ui.playground import Playground, ServeConfig
+from app.ui.playground import Playground
 from tests.support.wire_client import WireClient, wait_for
 
 PASSCODE = "4321-drag"
-
-
-@pytest.fixture
-def classroom(tmp_path: Path) -> Iterator[Playground]:
-    app = Playground(ServeConfig(port=0, data_dir=tmp_path / "data", teacher_passcode=PASSCODE))
-    app.start()
-    try:
-        yield app
-    finally:
-        app.stop()
 
 
 def connect(app: Playground) -> tuple[WireClient, int]:

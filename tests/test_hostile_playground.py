@@ -12,8 +12,6 @@ other paths: `tests/test_sim_survives.py`.)"""
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -29,7 +27,7 @@ from viser._gui_handles import (
 
 from app.classroom.roles import Role
 from app.ui.panels.teleop import GIZMO
-from app.ui.playground import Playground, ServeConfig
+from app.ui.playground import Playground
 from tests.support.wire_client import WireClient, strings, wait_for
 
 PASSCODE = "4321-hostile"
@@ -52,16 +50,6 @@ BAD_PROPS = (
     {"min": -1e9, "max": 1e9},
     {"label": "<img src=x onerror=alert(1)>"},
 )
-
-
-@pytest.fixture
-def classroom(tmp_path: Path) -> Iterator[Playground]:
-    app = Playground(ServeConfig(port=0, data_dir=tmp_path / "data", teacher_passcode=PASSCODE))
-    app.start()
-    try:
-        yield app
-    finally:
-        app.stop()
 
 
 def connect(app: Playground, **kw: Any) -> tuple[WireClient, int]:
