@@ -57,6 +57,22 @@ def test_a_matching_policy_scores_near_zero_and_wrong_units_score_large(
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_a_policy_that_only_continues_the_state_is_found_out_further_ahead(
+    dataset: Path,
+) -> None:
+    """The datasets' joints move 1 unit a frame: holding the current state+1 for the whole
+    chunk matches the first step but not the action recorded 3 frames later."""
+    ahead = open_loop(StatePlusOne(), dataset, stride=1, horizon=3)
+    assert ahead.horizon == 3 and len(ahead.frame) == 2 * (12 - 3)  # frames with 3 after them
+    assert np.allclose(ahead.recorded[:, 0] - ahead.predicted[:, 0], 3.0)  # 3 frames x 1 unit
+    assert np.all(ahead.joint_error[:3] > 0.5)  # the joints that move, 3 units off of ~3.5
+    assert np.all(ahead.joint_error[3:] < 1e-3)  # the joints that never move within an episode
+    with pytest.raises(DiagnoseError, match="beyond"):
+        open_loop(StatePlusOne(), dataset, horizon=6)  # the chunk holds 4 actions
+    with pytest.raises(DiagnoseError, match="no frames"):
+        open_loop(StatePlusOne(), dataset, horizon=12)
+
+
 def test_a_dataset_the_policy_cannot_read_says_why(dataset: Path, tmp_path: Path) -> None:
     class NeedsWrist(StatePlusOne):
         cameras = ("wrist", "side")
@@ -75,9 +91,11 @@ def test_the_cli_writes_the_plot_for_a_tiny_smolvla(
 ) -> None:
     out = tmp_path / "diag.png"
     args = ["diagnose", "--policy", "tiny", "--dataset", str(dataset), "--out", str(out)]
-    assert main([*args, "--stride", "4", "--inference", "stock", "--json"]) == 0
+    cli = [*args, "--stride", "4", "--inference", "stock", "--horizon", "2", "--json"]
+    assert main(cli) == 0
     report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert report["frames"] == 6 and np.isfinite(report["normalised_error"])
+    assert report["frames"] == 6 and report["horizon"] == 2  # frames 0, 4, 8 have 2 after
+    assert np.isfinite(report["normalised_error"])
     assert set(report["joint_error"]) >= {"shoulder_pan.pos", "gripper.pos"}
     assert out.is_file() and out.stat().st_size > 10_000
     assert main(["diagnose", "--policy", "tiny", "--dataset", str(tmp_path)]) == 2

@@ -28,6 +28,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--stride", type=int, default=5, help="every Nth frame (default 5)")
     p.add_argument("--max-frames", type=int, default=300, help="at most this many (default 300)")
     p.add_argument(
+        "--horizon",
+        type=int,
+        default=0,
+        metavar="K",
+        help="compare action K of each chunk with the action recorded K frames later (default "
+        "0; 15-30 shows whether the chunk knows where the cube is)",
+    )
+    p.add_argument(
         "--out", type=Path, default=Path("diagnose.png"), help="the plot (default diagnose.png)"
     )
     p.add_argument("--inference", default="fast", metavar="NAME", help=INFERENCE_HELP)
@@ -44,6 +52,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.stride < 1 or args.max_frames < 1:
         raise CliError("--stride and --max-frames must be >= 1")
+    if args.horizon < 0:
+        raise CliError("--horizon must be >= 0 (frames)")
     if not (args.dataset / "meta" / "info.json").is_file():
         raise CliError(f"{args.dataset} is not a LeRobot dataset (no meta/info.json)")
     env = TabletopEnv()
@@ -67,6 +77,7 @@ def run(args: argparse.Namespace) -> int:
             episodes=args.episode,
             stride=args.stride,
             max_frames=args.max_frames,
+            horizon=args.horizon,
             on_frame=step,
         )
     except DiagnoseError as e:
@@ -74,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
     finally:
         bar.close()
     out = plot(result, args.out)
-    print(f"{'joint':<16} normalised error")
+    print(f"{'joint':<16} normalised error, {result.horizon} steps ahead")
     for name, err in zip(result.summary()["joint_error"], result.joint_error, strict=True):
         print(f"{name:<16} {err:6.3f}")
     print(f"{'mean':<16} {result.error:6.3f}  over {len(result.frame)} frames; plot: {out}")

@@ -4,10 +4,13 @@ action).
 
 `open_loop(policy, dataset_dir)` feeds recorded frames (every `stride`-th of the chosen episodes)
 to `policy.infer` exactly as the sim would (`Observation`: state in SO-100 units, camera images
-(H, W, 3) uint8, the episode's task) and compares the first action of each chunk with the action
-recorded at that frame. Errors are normalised per joint by the dataset's action std, so 0 is a
-perfect match, and about 1 is no better than always predicting the mean; `plot(result, path)`
-draws predicted against recorded per joint (PNG).
+(H, W, 3) uint8, the episode's task) and compares action `horizon` of each chunk with the action
+recorded `horizon` frames later in the same episode (30 Hz frames; frames without that many
+after them are skipped). At horizon 0 a policy that merely continues the current state looks
+good; a chunk that knows where the cube is stays right 15-30 steps ahead. Errors are
+normalised per joint by the dataset's action std, so 0 is a perfect match, and about 1 is no
+better than always predicting the mean; `plot(result, path)` draws predicted against recorded
+per joint (PNG).
 """
 
 from __future__ import annotations
@@ -35,9 +38,10 @@ class OpenLoop:
     policy: str
     episode: np.ndarray  # (N,) episode index of each frame
     frame: np.ndarray  # (N,) frame index within its episode
-    predicted: np.ndarray  # (N, 6) the first action of the chunk at that frame
-    recorded: np.ndarray  # (N, 6) the action the demonstration took there
+    predicted: np.ndarray  # (N, 6) action `horizon` of the chunk predicted at that frame
+    recorded: np.ndarray  # (N, 6) the action the demonstration took `horizon` frames later
     scale: np.ndarray  # (6,) the dataset's action std per joint (floor 1e-3)
+    horizon: int = 0  # [frames] how far into each chunk the comparison looks
 
     @property
     def joint_error(self) -> np.ndarray:
@@ -55,6 +59,7 @@ class OpenLoop:
             "dataset": self.dataset,
             "policy": self.policy,
             "frames": int(len(self.frame)),
+            "horizon": self.horizon,
             "normalised_error": self.error,
             "joint_error": dict(zip(FEATURE_NAMES, map(float, self.joint_error), strict=True)),
         }
@@ -92,13 +97,17 @@ def open_loop(
     episodes: Sequence[int] | None = None,
     stride: int = 5,
     max_frames: int = 300,
+    horizon: int = 0,
     on_frame: Callable[[int, int], None] | None = None,
 ) -> OpenLoop:
     """Run `policy` on every `stride`-th frame of `episodes` (default all) of the LeRobot
-    dataset at `dataset_dir`, at most `max_frames` frames. `on_frame(done, total)` reports
+    dataset at `dataset_dir`, at most `max_frames` frames, comparing action `horizon` of each
+    chunk with the action recorded `horizon` frames later. `on_frame(done, total)` reports
     progress. `DiagnoseError` when the dataset cannot be read or does not fit the policy."""
     if stride < 1 or max_frames < 1:
         raise DiagnoseError(f"stride and max_frames must be >= 1, got {stride}, {max_frames}")
+    if horizon < 0:
+        raise DiagnoseError(f"horizon must be >= 0 frames, got {horizon}")
     root = Path(dataset_dir)
     info_path = root / "meta" / "info.json"
     if not info_path.is_file():
@@ -124,9 +133,12 @@ def open_loop(
                 f"{root} has no episode {unknown} (it has {ds.meta.total_episodes})"
             )
         wanted = wanted[np.isin(ep_index, list(episodes))]
-    wanted = wanted[frame_index[wanted] % stride == 0][:max_frames]
+    later = wanted + horizon  # the frame whose recorded action chunk step `horizon` predicts
+    same = later < len(ds)
+    same[same] = ep_index[later[same]] == ep_index[wanted[same]]
+    wanted = wanted[same & (frame_index[wanted] % stride == 0)][:max_frames]
     if len(wanted) == 0:
-        raise DiagnoseError(f"{root}: no frames to check")
+        raise DiagnoseError(f"{root}: no frames to check (episodes shorter than {horizon}?)")
 
     predicted, recorded = [], []
     policy.reset()
@@ -145,8 +157,14 @@ def open_loop(
             task=str(item["task"]),
             images=images,
         )
-        predicted.append(policy.infer(obs).actions[0])
-        recorded.append(item[ACTION].numpy().astype(np.float64))
+        chunk = policy.infer(obs).actions  # (T, 6)
+        if horizon >= len(chunk):
+            raise DiagnoseError(
+                f"horizon {horizon} is beyond {policy.name}'s chunk of {len(chunk)} actions"
+            )
+        predicted.append(chunk[horizon])
+        target = item if horizon == 0 else ds[int(i) + horizon]
+        recorded.append(target[ACTION].numpy().astype(np.float64))
         if on_frame is not None:
             on_frame(n + 1, len(wanted))
     return OpenLoop(
@@ -157,6 +175,7 @@ def open_loop(
         predicted=np.asarray(predicted),
         recorded=np.asarray(recorded),
         scale=scale,
+        horizon=horizon,
     )
 
 
@@ -180,8 +199,9 @@ def plot(result: OpenLoop, path: str | Path) -> Path:
     for ax in axes[1]:
         ax.set_xlabel("checked frame (episodes left to right)")
     fig.suptitle(
-        f"{Path(result.policy).name} on {Path(result.dataset).name}: normalised error "
-        f"{result.error:.2f} over {len(x)} frames (0 = perfect, ~1 = the mean)",
+        f"{Path(result.policy).name} on {Path(result.dataset).name}, {result.horizon} steps "
+        f"ahead: normalised error {result.error:.2f} over {len(x)} frames "
+        "(0 = perfect, ~1 = the mean)",
         fontsize=11,
     )
     fig.tight_layout()
