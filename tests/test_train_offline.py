@@ -24,6 +24,7 @@ from policy.smolvla.offline import (
     make_smolvla_config,
     predict_chunk,
 )
+from policy.train.args import base_args
 
 LEROBOT_TRAIN = Path(sys.executable).with_name("lerobot-train")
 
@@ -68,9 +69,22 @@ def test_tiny_policy_predicts_a_chunk(vlm_dir: Path, tmp_path: Path) -> None:
 
 
 def test_unknown_size_lists_the_valid_ones(tmp_path: Path) -> None:
-    with pytest.raises(ValueError, match=r"\['full', 'tiny'\]"):
+    with pytest.raises(ValueError, match=r"\['full', 'small', 'tiny'\]"):
         build_smolvlm_dir("huge", tmp_path)
     assert SIZES["full"].image_seq_len == 64 and SIZES["tiny"].image_seq_len == 4
+    assert SIZES["small"].image_seq_len == 64  # SmolVLA's 64 visual tokens a camera
+
+
+def test_small_from_scratch_trains_its_whole_backbone(tmp_path: Path) -> None:
+    """A random backbone left frozen (lerobot's default) never learns to see: the `small`
+    recipe unfreezes it, at 128 px; `tiny` keeps the measured default."""
+    small = base_args("small", "cpu", tmp_path)
+    assert "--policy.freeze_vision_encoder=false" in small
+    assert "--policy.train_expert_only=false" in small
+    assert "--policy.resize_imgs_with_padding=[128,128]" in small
+    vlm = next(a.split("=", 1)[1] for a in small if a.startswith("--policy.vlm_model_name="))
+    assert Path(vlm).name.startswith("smolvlm-small-")
+    assert "--policy.train_expert_only=false" not in base_args("tiny", "cpu", tmp_path)
 
 
 @pytest.mark.slow

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from app.errors import CliError
-from policy.train.recipe import DEFAULT
+from policy.train.recipe import DEFAULT, SMALL, recipe_for
 
 if TYPE_CHECKING:
     from tqdm import tqdm
@@ -38,14 +38,18 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="a recorded dataset dir; repeat to train on several (merged first)",
     )
     p.add_argument(
-        "--policy", default="tiny", help="base: tiny | checkpoint PATH | Hub id (default tiny)"
+        "--policy",
+        default="tiny",
+        help="base: tiny | small (from scratch) | checkpoint PATH | Hub id (default tiny)",
     )
     p.add_argument(
-        "--steps", type=int, default=DEFAULT.steps, help=f"optimizer steps ({DEFAULT.steps})"
+        "--steps",
+        type=int,
+        default=None,
+        help=f"optimizer steps (default: the base's recipe, {DEFAULT.steps} for tiny, "
+        f"{SMALL.steps} for small)",
     )
-    p.add_argument(
-        "--batch-size", type=int, default=DEFAULT.batch_size, help=f"({DEFAULT.batch_size})"
-    )
+    p.add_argument("--batch-size", type=int, default=None, help=f"(default {DEFAULT.batch_size})")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="new run directory")
     p.add_argument("--save-freq", type=int, default=0, help="steps between checkpoints (0: ~4)")
     p.add_argument(
@@ -103,6 +107,9 @@ def run(args: argparse.Namespace) -> int:
     from policy.train.job import FinetuneError, FinetuneJob, FinetuneRequest
 
     task = args.eval_task or (_demo_task(args.dataset) if args.eval_freq else None)
+    recipe = recipe_for(args.policy)
+    args.steps = recipe.steps if args.steps is None else args.steps
+    args.batch_size = recipe.batch_size if args.batch_size is None else args.batch_size
     try:
         request = FinetuneRequest(
             datasets=tuple(args.dataset),
@@ -121,7 +128,7 @@ def run(args: argparse.Namespace) -> int:
         job.start()
     except (FinetuneError, CheckpointError, CheckpointMismatch) as e:
         raise CliError(str(e)) from None
-    wall = DEFAULT.expected_wall_s(args.steps, args.batch_size)
+    wall = recipe.expected_wall_s(args.steps, args.batch_size)
     print(f"expected wall time on a quiet 2-core CPU: about {wall / 60:.0f} min", file=sys.stderr)
     bar = tqdm(total=args.steps, desc="finetune", unit="step", file=sys.stderr)
     try:

@@ -64,7 +64,7 @@ log = logging.getLogger(__name__)
 
 NOISE_SEED: Final = 0  # of the flow-matching noise after each reset()
 
-_BUILT_VLM: Final = re.compile(r"smolvlm-(tiny|full)-v(\d+)")
+_BUILT_VLM: Final = re.compile(r"smolvlm-(tiny|small|full)-v(\d+)")
 DEFAULT_FAST: Final = "fast"  # the fast-path preset a CPU backend switches to (None: stock)
 
 

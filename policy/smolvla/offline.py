@@ -6,7 +6,10 @@
 model and a SmolVLM (SigLIP) vision model, a small byte-level BPE tokenizer with SmolVLM's
 special tokens, a `SmolVLMProcessor`) in two sizes:
 
-- `tiny`: for tests and CI (text 64 wide x 4 layers, vision 32 x 2 layers, 64 px images);
+- `tiny`: for tests and CI (text 64 wide x 4 layers, vision 32 x 2 layers, 64 px images, 4
+  visual tokens a camera);
+- `small`: what a CPU can train to see the cubes (the same text model, vision 64 x 2 layers on
+  128 px images in 8 px patches, pixel-shuffled 2x2 to SmolVLA's 64 visual tokens a camera);
 - `full`: SmolVLM2-500M's shapes (text 960 x 32 layers, vision 768 x 12 layers, 512 px), for
   timing a real-sized policy with random weights.
 
@@ -106,12 +109,14 @@ class VLMShape:
 
 SIZES: Final = {
     "tiny": VLMShape(64, 4, 4, 2, 16, 128, 512, 32, 2, 2, 64, 64, 16, 2, 512),
+    "small": VLMShape(64, 4, 4, 2, 16, 128, 512, 64, 2, 4, 128, 128, 8, 2, 512),
     # SmolVLM2-500M-Video-Instruct
     "full": VLMShape(960, 32, 15, 5, 64, 2560, 49280, 768, 12, 12, 3072, 512, 16, 4, 512),
 }
-#: SmolVLA settings per size (tiny: a fast policy; full: lerobot's defaults).
+#: SmolVLA settings per size (tiny and small: fast policies; full: lerobot's defaults).
 POLICY_SETTINGS: Final[dict[str, dict[str, Any]]] = {
     "tiny": {"num_vlm_layers": 4, "chunk_size": 50, "n_action_steps": 50, "num_steps": 4},
+    "small": {"num_vlm_layers": 4, "chunk_size": 50, "n_action_steps": 50, "num_steps": 10},
     "full": {"num_vlm_layers": 16, "chunk_size": 50, "n_action_steps": 50, "num_steps": 10},
 }
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Final
 
 import numpy as np
 from safetensors.numpy import load_file
@@ -17,23 +18,26 @@ from safetensors.numpy import load_file
 from policy.features import ACTION, STATE
 from policy.smolvla.checkpoint import CheckpointMismatch, is_hub_id, read_config, resolve_checkpoint
 from policy.smolvla.offline import POLICY_SETTINGS, SIZES, build_smolvlm_dir
-from policy.train.recipe import DEFAULT
+from policy.train.recipe import recipe_for
+
+#: Bases `finetune` trains from scratch (random weights on a locally built SmolVLM).
+SCRATCH_BASES: Final = ("tiny", "small")
 
 
 def base_args(policy: str, device: str, cache_dir: Path | None) -> list[str]:
-    """`--policy.*` arguments for the base `policy` (`tiny` | PATH | HUB_ID)."""
+    """`--policy.*` arguments for the base `policy` (`tiny` | `small` | PATH | HUB_ID)."""
     common = ["--policy.push_to_hub=false", f"--policy.device={device}"]
-    if policy == "tiny":
-        vlm = build_smolvlm_dir("tiny", cache_dir)
-        res = SIZES["tiny"].image_size
-        settings = [f"--policy.{k}={v}" for k, v in POLICY_SETTINGS["tiny"].items()]
+    if policy in SCRATCH_BASES:
+        vlm = build_smolvlm_dir(policy, cache_dir)
+        res = SIZES[policy].image_size
+        settings = [f"--policy.{k}={v}" for k, v in POLICY_SETTINGS[policy].items()]
         return [
             "--policy.type=smolvla",
             f"--policy.vlm_model_name={vlm}",
             "--policy.load_vlm_weights=false",
             f"--policy.resize_imgs_with_padding=[{res},{res}]",
             *settings,
-            *DEFAULT.policy_args(),  # from scratch: the recipe (policy.train.recipe)
+            *recipe_for(policy).policy_args(),  # from scratch: its recipe (policy.train.recipe)
             *common,
         ]
     if is_hub_id(policy):
@@ -72,4 +76,4 @@ def check_trained_stats(ckpt: Path, dataset_root: Path) -> None:
                 )
 
 
-__all__ = ["base_args", "check_trained_stats"]
+__all__ = ["SCRATCH_BASES", "base_args", "check_trained_stats"]

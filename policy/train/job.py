@@ -36,7 +36,7 @@ from policy.smolvla.checkpoint import (
     resolve_checkpoint,
 )
 from policy.smolvla.offline import DEFAULT_CACHE
-from policy.train.args import base_args, check_trained_stats
+from policy.train.args import SCRATCH_BASES, base_args, check_trained_stats
 from policy.train.data import (
     FinetuneError,
     NoEpisodesError,
@@ -183,7 +183,7 @@ class FinetuneJob:
                 for c, a in BASE_CAMERA_ALIASES.items()
                 if c in infos[0].cameras
             }
-        elif req.policy != "tiny":
+        elif req.policy not in SCRATCH_BASES:
             mapping = check_features(read_config(resolve_checkpoint(req.policy)), infos[0].cameras)
             rename = {IMAGE_PREFIX + c: k for c, k in mapping.items() if k != IMAGE_PREFIX + c}
         self._lock.acquire(f"pid {os.getpid()}, out {req.out_dir}")

@@ -46,5 +46,16 @@ class Recipe:
 
 
 DEFAULT: Final = Recipe()
+#: `small` from scratch: the whole backbone trains (frozen, its random vision features would
+#: never learn where a cube is). Measured in benchmarks/README.md, "Learning, fourth session".
+SMALL: Final = Recipe(steps=6000, train_backbone=True, step_s=0.30)
+RECIPES: Final = {"tiny": DEFAULT, "small": SMALL}
 
-__all__ = ["DEFAULT", "Recipe"]
+
+def recipe_for(base: str) -> Recipe:
+    """The recipe of a from-scratch base (`tiny`, `small`); a checkpoint or Hub base keeps the
+    settings it was trained with, and gets `DEFAULT`'s steps and batch size."""
+    return RECIPES.get(base, DEFAULT)
+
+
+__all__ = ["DEFAULT", "RECIPES", "SMALL", "Recipe", "recipe_for"]
