@@ -11,6 +11,12 @@ import pytest
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
+from policy.data.realtime import no_realtime  # noqa: E402
+
+# Before any test starts a thread: a test that encodes video (SVT-AV1) must not turn pytest's
+# threads SCHED_FIFO, which would starve the servers and Chromium it starts (realtime.py).
+no_realtime()
+
 ARTIFACTS = Path(__file__).resolve().parent / "artifacts"
 
 

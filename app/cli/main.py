@@ -44,6 +44,9 @@ def _import_mujoco() -> None:
 
 def main(argv: list[str] | None = None) -> int:
     import app  # noqa: F401  (selects MUJOCO_GL=egl before mujoco loads)
+    from policy.data.realtime import no_realtime
+
+    no_realtime()  # before any thread starts: none of them may turn SCHED_FIFO (realtime.py)
 
     try:
         _import_mujoco()

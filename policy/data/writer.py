@@ -29,6 +29,7 @@ import numpy as np
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from policy.data.journal import EpisodeJournal, WriterLock
+from policy.data.realtime import no_realtime
 from policy.features import (
     ACTION,
     CAMERAS,
@@ -248,6 +249,7 @@ class DatasetWriter:
                         frame[image_key(cam)] = f.images[cam]
                     ds.add_frame(frame)
                 t1 = time.perf_counter()
+                no_realtime()  # SVT-AV1 would turn this thread SCHED_FIFO 99 (realtime.py)
                 ds.save_episode(parallel_encoding=self.parallel_encoding)
                 ds.finalize()
                 t2 = time.perf_counter()
