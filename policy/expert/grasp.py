@@ -28,6 +28,12 @@ GRIP_SHUT: Final = 5.0  # measured below this, the jaws closed on nothing
 ZONE_INWARD: Final = 0.015  # [m] release point offset from a zone centre towards the base
 #: Cube centre in the TCP frame when grasped [m]: 2 mm off the fixed jaw's pad, pad height.
 GRASP_IN_TCP: Final = np.array([-0.0065, -0.0050, 0.0])  # (3,)
+#: Cube centre in the TCP frame when the open jaws are lowered around it [m]: 5.5 mm from the
+#: fixed jaw's pad, so a TCP up to ~5 mm off towards the fixed jaw (~12 mm towards the moving
+#: one) still closes on it; closing slides the cube to `GRASP_IN_TCP`. Lowered at `GRASP_IN_TCP`
+#: instead, a TCP 2 mm off lands the fixed jaw on the cube. (Centred in the 4.3 cm opening,
+#: -13.5 mm, some descents near the workspace edge stop short.)
+GRASP_APPROACH_IN_TCP: Final = np.array([-0.0100, -0.0050, 0.0])  # (3,)
 RELEASE_TOL: Final = 0.015  # [m] a cube this close to its goal, in a half-open hand, is let go
 IN_HAND_TOL: Final = 0.015  # [m] cube centre this close to the grasp point: it is in the hand
 JAW_CLEARANCE: Final = 0.035  # [m] the open moving jaw wants this much room from other cubes
@@ -126,6 +132,7 @@ __all__ = [
     "GRIP_SHUT",
     "ZONE_INWARD",
     "GRASP_IN_TCP",
+    "GRASP_APPROACH_IN_TCP",
     "RELEASE_TOL",
     "IN_HAND_TOL",
     "JAW_CLEARANCE",

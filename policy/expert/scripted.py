@@ -31,6 +31,7 @@ import mujoco
 import numpy as np
 
 from policy.expert.grasp import (
+    GRASP_APPROACH_IN_TCP,
     GRASP_IN_TCP,
     GRIP_CLOSED,
     GRIP_EMPTY_OPEN,
@@ -80,12 +81,22 @@ class ExpertConfig:
     continue_shift_ticks: int = 15
     carry_slack: float = 0.01  # [m] below `carry_height` by this counts as carried high enough
     ik_rot_tol: float = 0.05  # [rad] accept an IK orientation this close
+    #: [m] cube centre along the TCP's closing axis where the open jaws are lowered
+    #: (`GRASP_APPROACH_IN_TCP`; `GRASP_IN_TCP[0]` lowers it 2 mm off the fixed jaw's pad).
+    grasp_approach_x: float = float(GRASP_APPROACH_IN_TCP[0])
 
     def __post_init__(self) -> None:
         if not 0 < self.approach_height < 0.2 or self.carry_height <= 0:
             raise ValueError(f"bad expert config {self}")
         if min(self.close_hold_ticks, self.open_hold_ticks) < 0:
             raise ValueError(f"hold ticks must be >= 0, got {self}")
+
+
+def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    """Distance [m] from point `p` to the segment from `a` to `b` (all (3,) [m])."""
+    ab = b - a
+    t = float(np.clip(np.dot(p - a, ab) / max(float(np.dot(ab, ab)), 1e-12), 0.0, 1.0))
+    return float(np.linalg.norm(p - (a + t * ab)))
 
 
 class ScriptedExpert:
@@ -269,11 +280,18 @@ class ScriptedExpert:
         yaw = grasp_yaw(cube[:3], quat_yaw(cube[3:]), others)
         quat = fingers_down_quat(yaw)
         x_axis = np.array([np.cos(yaw), np.sin(yaw), 0.0])
-        # TCP such that the cube centre lands at GRASP_IN_TCP: TCP = c - R @ g.
-        grasp = cube[:3] - GRASP_IN_TCP[0] * x_axis - np.array([0, 0, GRASP_IN_TCP[1]])
-        grasp[2] = max(grasp[2], CUBE_HALF - GRASP_IN_TCP[1])
+        # TCP such that the cube centre lands at (x, GRASP_IN_TCP[1]): TCP = c - R @ g. The
+        # jaws are lowered with the cube centred (`grasp_approach_x`); closing slides it to
+        # the fixed jaw's pad (`GRASP_IN_TCP`), so a grasp under way may see the cube anywhere
+        # between the two.
+        lowered = np.array([0, 0, GRASP_IN_TCP[1]])
+        grasp = cube[:3] - cfg.grasp_approach_x * x_axis - lowered
+        held = cube[:3] - GRASP_IN_TCP[0] * x_axis - lowered
+        grasp[2] = held[2] = max(grasp[2], CUBE_HALF - GRASP_IN_TCP[1])
+        if not self._reachable(path.q, grasp, quat):  # e.g. at the edge of the workspace
+            grasp = held
         above = grasp + [0, 0, cfg.approach_height]
-        at_grasp = np.linalg.norm(tcp - grasp) < cfg.near_tol
+        at_grasp = _segment_distance(tcp, grasp, held) < cfg.near_tol
         xy_off = float(np.linalg.norm(tcp[:2] - grasp[:2]))
         over = xy_off < cfg.near_tol and tcp[2] > grasp[2]
         grip = float(sim_to_so100(path.q)[5])
@@ -337,6 +355,11 @@ class ScriptedExpert:
         out = q.copy()
         out[5] = so100_to_sim(np.r_[np.zeros(5), grip])[5]
         return out
+
+    def _reachable(self, q0: np.ndarray, pos: np.ndarray, quat: np.ndarray) -> bool:
+        """IK from `q0` reaches the TCP position `pos` [m] within `pos_tol`."""
+        tcp, _ = self.ik.forward(self._solve(q0, pos, quat))
+        return bool(np.linalg.norm(tcp - pos) < self.config.pos_tol)
 
     def _solve(self, q0: np.ndarray, pos: np.ndarray, quat: np.ndarray | None) -> np.ndarray:
         """IK from `q0`; if that sticks (e.g. the wrist roll at its limit), from fresh seeds
