@@ -26,7 +26,11 @@ if [ ! -x .venv/bin/python ]; then
 fi
 .venv/bin/python -m pip install -q --disable-pip-version-check uv
 # The lock pins every package (torch's PyPI wheel is the CUDA build: about 6 GB, ~3 min).
-.venv/bin/python -m uv pip install -q --python .venv/bin/python -r requirements.lock
+# Bytecode is compiled here, once: uv does not by default, and where PYTHONDONTWRITEBYTECODE is
+# set (this machine) every process would compile torch, transformers and lerobot from source
+# again (the imports of `serve` took 22 s of CPU instead of 9).
+.venv/bin/python -m uv pip install -q --compile-bytecode --python .venv/bin/python \
+  -r requirements.lock
 .venv/bin/python -m uv pip install -q --python .venv/bin/python --no-deps -e .
 # Our tasks as a LeRobot env plugin (lerobot imports distributions named lerobot_env_*):
 .venv/bin/python -m uv pip install -q --python .venv/bin/python --no-deps \
