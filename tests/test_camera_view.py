@@ -23,7 +23,8 @@ def test_the_camera_panel_shows_the_policys_own_frames_while_it_runs(tmp_path: P
     clients = HeadlessClients(app.port, n=1)  # someone watching: the feed renders when idle
     try:
         assert clients.wait_first_frames() and not clients.stats[0].errors, clients.stats[0].errors
-        assert app.runtime.policy.fast.wait(timeout=300), app.runtime.policy.speed_status()
+        # the fast path's warm-up over (serving, or stock on a CPU that cannot run it)
+        assert app.runtime.policy.fast.done.wait(timeout=300), app.runtime.policy.speed_status()
         wait_until(lambda: app.cameras.frames > 0, 60, "the feed's own first frame (idle)")
         app.panel._submit(None)  # the Run button, as the local user
         wait_until(lambda: app.cameras.shown >= 3, 120, "three of the policy's frames shown")

@@ -11,8 +11,10 @@ import pytest
 from app.ui.playground import Playground, ServeConfig
 from policy.smolvla.fast import accelerate as sf
 from tests.browser import wait_until
+from tests.support.cpu import needs_packed_linear
 
 
+@needs_packed_linear
 def test_warm_up_does_not_block_the_tick_and_shows_in_the_panel(
     tmp_path: Path, held_fast_path: threading.Event, monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -21,6 +21,7 @@ from policy.smolvla.fast import accelerate as sf
 from policy.smolvla.offline import build_random_pretrained
 from policy.types import Observation
 from scenes.so100 import so100_limits
+from tests.support.cpu import needs_packed_linear
 from tests.test_train_offline import synthetic_images
 
 
@@ -159,6 +160,7 @@ def _rel(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.linalg.norm(a - b) / np.linalg.norm(b))
 
 
+@needs_packed_linear
 def test_stock_serves_at_once_while_the_fast_path_warms_up(
     tiny_ckpt: Path, held_fast_path: threading.Event
 ) -> None:
@@ -194,6 +196,23 @@ def test_stock_is_one_flag_away(cache: Path) -> None:
     assert backend.infer(_obs()).actions.shape == (50, 6)
 
 
+def test_a_cpu_without_packed_bf16_serves_stock_at_once_and_says_why(
+    tiny_ckpt: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """An AVX2-only CPU (no AVX512, no AVX-NE-CONVERT): no warm-up is started at all."""
+    from policy.smolvla.fast import switch
+
+    monkeypatch.setattr(switch, "packing_available", lambda: "needs avx512bw (test)")
+    backend = SmolVLABackend.load(tiny_ckpt)
+    assert backend.fast.done.is_set() and backend.fast.start() is None
+    assert (
+        backend.speed_status() == "stock (this CPU cannot run preset fast: needs avx512bw (test))"
+    )
+    assert backend.fast.policy is backend.policy
+    assert backend.infer(_obs()).actions.shape == (50, 6)
+
+
+@needs_packed_linear
 def test_a_failing_fast_path_stays_stock_and_says_why(
     tiny_ckpt: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
 ) -> None:

@@ -23,6 +23,7 @@ from policy.smolvla.fast.expert_step import ExpertStep
 from policy.smolvla.fast.packed import fuse_vision_layers
 from policy.smolvla.fast.threads import few_threads
 from policy.smolvla.offline import build_smolvlm_dir, make_random_policy, make_smolvla_config
+from tests.support.cpu import needs_packed_linear
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -60,7 +61,7 @@ def test_pinned_version_matches_the_lock() -> None:
     assert sf.check_version() is None
 
 
-@pytest.mark.parametrize("preset", ["fast", "fast-v1"])
+@pytest.mark.parametrize("preset", [pytest.param("fast", marks=needs_packed_linear), "fast-v1"])
 def test_fast_matches_stock_fp32_within_1_percent(tiny: Any, preset: str) -> None:
     policy, _, post, batch, noise = tiny
     stock = _actions(post, _run(policy, batch, noise))
@@ -76,6 +77,7 @@ def test_fast_matches_stock_fp32_within_1_percent(tiny: Any, preset: str) -> Non
     assert torch.equal(_actions(post, _run(policy, batch, noise)), stock)
 
 
+@needs_packed_linear
 def test_adapters_attach(tiny: Any) -> None:
     handle = sf.accelerate(tiny[0], "fast")
     fast = handle.fast
@@ -92,6 +94,7 @@ def test_adapters_attach(tiny: Any) -> None:
     assert sf.param_bytes(fast) > 0
 
 
+@needs_packed_linear
 def test_vision_batch_makes_one_siglip_call_for_both_cameras(tiny: Any) -> None:
     policy, _, _, batch, noise = tiny
     handle = sf.accelerate(policy, "fast")
@@ -108,6 +111,7 @@ def test_vision_batch_makes_one_siglip_call_for_both_cameras(tiny: Any) -> None:
     assert "embed_image" not in vars(handle.fast.model.vlm_with_expert)  # class method again
 
 
+@needs_packed_linear
 def test_packed_linear_is_the_linear() -> None:
     lin = torch.nn.Linear(48, 40).to(torch.bfloat16)
     x = torch.randn(2, 7, 48)  # fp32 in: cast like the bf16 hook does
@@ -117,6 +121,7 @@ def test_packed_linear_is_the_linear() -> None:
         )
 
 
+@needs_packed_linear
 def test_fused_siglip_layer_is_the_layer(tiny: Any) -> None:
     fast = sf.accelerate(tiny[0], "fast-v1").fast  # bf16, unfused
     layer = fast.model.vlm_with_expert.vlm.model.vision_model.encoder.layers[0]
@@ -129,6 +134,7 @@ def test_fused_siglip_layer_is_the_layer(tiny: Any) -> None:
     assert sf.relative_error(out, ref) < 0.01
 
 
+@needs_packed_linear
 def test_expert_step_projects_the_prefix_once_per_chunk(tiny: Any) -> None:
     """Cross-attention layers project the prefix K/V once per chunk (lerobot: every step)."""
     policy, _, post, batch, noise = tiny
@@ -206,6 +212,7 @@ def test_a_policy_missing_an_attribute_falls_back(tiny: Any) -> None:
     assert not handle.active and handle.fast is None
 
 
+@needs_packed_linear
 @pytest.mark.parametrize(("preset", "steps", "pad"), [("fast-3steps", 3, 64), ("fast-256", 4, 256)])
 def test_preset_flags_do_what_they_say(tiny: Any, preset: str, steps: int, pad: int) -> None:
     policy, _, _, batch, noise = tiny
@@ -255,6 +262,7 @@ def test_presets_describe_themselves() -> None:
     assert sf.PRESETS["stock"].summary == "stock"
 
 
+@needs_packed_linear
 def test_few_threads_restores_the_process_setting(tiny: Any) -> None:
     before = torch.get_num_threads()
     with few_threads(1):
@@ -275,6 +283,7 @@ def test_few_threads_restores_the_process_setting(tiny: Any) -> None:
     assert set(seen) == {1} and torch.get_num_threads() == before
 
 
+@needs_packed_linear
 def test_adaptive_threads_run_each_phase_on_its_chosen_count(tiny: Any) -> None:
     policy, _, _, batch, noise = tiny
     before = torch.get_num_threads()

@@ -15,6 +15,7 @@ fused. LayerNorms stay `F.layer_norm` with the layer's own parameters.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import Any, Final
 
@@ -31,8 +32,10 @@ _FUSABLE_ACT: Final = {
 }
 
 
+@functools.cache
 def packing_available() -> str | None:
-    """None when oneDNN bf16 packed linears work here, else why not (one line)."""
+    """None when oneDNN bf16 packed linears work on this CPU, else why not (one line; oneDNN
+    needs AVX512-BW/VL/DQ or AVX-NE-CONVERT for them)."""
     if not torch.backends.mkldnn.is_available():
         return "oneDNN (mkldnn) is not available in this torch build"
     try:

@@ -29,6 +29,7 @@ import torch
 from lerobot.policies.smolvla import SmolVLAPolicy
 
 from policy.smolvla.fast import accelerate as sf
+from policy.smolvla.fast.packed import packing_available
 
 log = logging.getLogger(__name__)
 
@@ -71,6 +72,10 @@ class FastSwitch:
         elif torch.device(device).type != "cpu":
             self.state = "unsupported"
             self.reason = f"the fast path is for CPU; the policy runs on {device}"
+            self.done.set()
+        elif self.preset.packed_linear and (why := packing_available()):
+            self.state = "unsupported"  # e.g. an AVX2-only CPU: bf16 there is slower anyway
+            self.reason = f"this CPU cannot run preset {self.preset.name}: {why}"
             self.done.set()
         else:
             self.state = "warming"
