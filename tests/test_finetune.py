@@ -68,6 +68,40 @@ def test_cli_refuses_no_episodes(tmp_path: Path, capsys: pytest.CaptureFixture) 
     assert code == 2 and "record some demos first" in capsys.readouterr().err
 
 
+def test_an_incomplete_dataset_is_refused_with_what_it_lacks(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    """A dataset lerobot cannot load locally (files lost after a crash or by hand) would send
+    lerobot to the Hugging Face hub for `local/<name>`; finetune and diagnose say what is
+    missing instead, and the dataset on disk is left as it is."""
+    import shutil
+
+    from app.cli.main import main
+    from policy.data.integrity import missing_parts
+
+    root = write_dataset(tmp_path / "data", "cut", episodes=2, ticks=6)
+    assert missing_parts(root) == []
+    video = next((root / "videos").rglob("*.mp4"))
+    backup = tmp_path / "video.mp4"
+    shutil.copy(video, backup)
+    video.unlink()
+    out = tmp_path / "run"
+    assert main(["finetune", "--dataset", str(root), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "is incomplete" in err and video.relative_to(root).as_posix() in err, err
+    assert main(["diagnose", "--policy", "tiny", "--dataset", str(root)]) == 2
+    assert "is incomplete" in capsys.readouterr().err
+    assert not out.exists() and (root / "meta" / "info.json").is_file()
+    shutil.copy(backup, video)
+    info = json.loads((root / "meta" / "info.json").read_text())
+    info["total_episodes"] = 3  # an episode counted whose rows were never written
+    (root / "meta" / "info.json").write_text(json.dumps(info))
+    assert missing_parts(root) == [
+        "meta/episodes/ lacks episode(s) 2 of 3 (info.json counts 3)",
+        "the data files lack episode(s) 2 of 3",
+    ]
+
+
 @pytest.mark.slow
 def test_finetune_five_steps_and_the_checkpoint_loads(
     dataset: Path, cache: Path, tmp_path: Path

@@ -13,6 +13,8 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+from policy.data.integrity import missing_parts
+from policy.data.journal import EpisodeJournal
 from policy.features import ACTION, IMAGE_PREFIX, STATE
 from policy.smolvla.checkpoint import CheckpointError
 
@@ -59,6 +61,13 @@ def read_dataset(root: str | Path) -> DatasetInfo:
     cameras = tuple(k[len(IMAGE_PREFIX) :] for k in feats if k.startswith(IMAGE_PREFIX))
     if not cameras:
         raise FinetuneError(f"dataset {root} has no camera images; SmolVLA needs at least one")
+    if not EpisodeJournal(root).is_open:  # a save under way (or a rollback due) is not a loss
+        missing = missing_parts(root)
+        if missing:
+            raise FinetuneError(
+                f"dataset {root} is incomplete, lerobot cannot load it: {'; '.join(missing)}. "
+                "Record it again, or move it to the trash"
+            )
     return DatasetInfo(root, episodes, int(info["total_frames"]), int(info["fps"]), cameras)
 
 

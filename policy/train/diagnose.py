@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from policy.data.integrity import missing_parts
 from policy.features import ACTION, FEATURE_NAMES, IMAGE_PREFIX, STATE
 from policy.types import Observation, Policy
 
@@ -115,6 +116,9 @@ def open_loop(
     info = json.loads(info_path.read_text())
     cameras = _check(policy, info.get("features", {}), root)
 
+    missing = missing_parts(root)
+    if missing:
+        raise DiagnoseError(f"{root} is incomplete, lerobot cannot load it: {'; '.join(missing)}")
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     try:
