@@ -44,6 +44,24 @@ def test_parse_step_reads_lerobot_metrics_lines() -> None:
     assert parse_step("INFO Creating dataset") is None
 
 
+def test_steps_past_1000_are_counted_not_rounded() -> None:
+    """lerobot prints `step:2K` for every step from 1500 to 2499: the progress bar, the ETA
+    and the loss plot's x axis would stand still for 1000 steps."""
+    from policy.train.trainer import exact_step
+
+    lines = [f"step:{s} smpl:8 ep:1 epch:0.1 loss:0.5 grdn:1" for s in ("998", "999", "1K", "1K")]
+    lines += ["step:2K smpl:16K ep:9 epch:3.0 loss:0.25 grdn:1"]
+    step = None
+    seen = []
+    for line in lines:
+        parsed = parse_step(line)
+        assert parsed is not None
+        step = exact_step(parsed[0], step, log_freq=1)
+        seen.append(step)
+    assert seen == [998, 999, 1000, 1001, 1002]
+    assert exact_step(2000, None, 1) == 2000  # a first line past 1000: the best there is
+
+
 def test_no_episodes_is_refused_before_starting(tmp_path: Path, cache: Path) -> None:
     empty = tmp_path / "empty"
     (empty / "meta").mkdir(parents=True)

@@ -45,7 +45,7 @@ from policy.train.data import (
     repair_last_link,
 )
 from policy.train.lock import FinetuneBusy, FinetuneLock, finetune_running, signal_group
-from policy.train.trainer import ENV_TYPE, parse_eval, parse_step, trainer_command
+from policy.train.trainer import ENV_TYPE, exact_step, parse_eval, parse_step, trainer_command
 
 STATES: Final = ("idle", "preparing", "running", "done", "failed", "cancelled")
 
@@ -331,8 +331,9 @@ class FinetuneJob:
                 now = time.monotonic()
                 with self._mutex:
                     live = self._live
-                    live.step = parsed[0]
-                    live.loss.append(parsed)
+                    previous = live.loss[-1][0] if live.loss else None
+                    live.step = exact_step(parsed[0], previous, self.request.log_freq)
+                    live.loss.append((live.step, parsed[1]))
                     live.first = live.first or (parsed[0], now)
                     live.last = (parsed[0], now)
         return proc.wait()

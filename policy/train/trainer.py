@@ -29,6 +29,15 @@ def parse_step(line: str) -> tuple[int, float] | None:
         return None
 
 
+def exact_step(printed: int, previous: int | None, log_freq: int) -> int:
+    """The step of a metrics line: lerobot prints it exactly below 1000 and rounded from then
+    on (`step:2K` for 1500-2499), so past 1000 the step is the previous line's plus
+    `log_freq` (one metrics line every `log_freq` steps)."""
+    if printed < 1000 or previous is None:
+        return printed
+    return previous + log_freq
+
+
 def parse_eval(line: str) -> tuple[str, float | int] | None:
     """("start", step) or ("result", success rate 0..1) from a lerobot-train eval line."""
     m = EVAL_START.search(line)
@@ -58,4 +67,4 @@ def trainer_command(num_processes: int | None = None, device: str = "cpu") -> li
     return [*launch, *train]
 
 
-__all__ = ["ENV_TYPE", "parse_eval", "parse_step", "trainer_command"]
+__all__ = ["ENV_TYPE", "exact_step", "parse_eval", "parse_step", "trainer_command"]
