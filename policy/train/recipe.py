@@ -47,7 +47,8 @@ class Recipe:
 
 DEFAULT: Final = Recipe()
 #: `small` from scratch: the whole backbone trains (frozen, its random vision features would
-#: never learn where a cube is). Measured in benchmarks/README.md, "Learning, fourth session".
+#: never learn where a cube is). Not yet a recipe that succeeds: on 30 demos of each colour it
+#: scored 0 of 30 held-out layouts (benchmarks/README.md, "Learning, fourth session").
 SMALL: Final = Recipe(steps=6000, train_backbone=True, step_s=0.30)
 RECIPES: Final = {"tiny": DEFAULT, "small": SMALL}
 
