@@ -97,6 +97,35 @@ def test_busy_port_moves_to_the_next_one_and_says_so(tmp_path) -> None:
     assert not _port_busy("127.0.0.1", port)  # positive control: a free port is not busy
 
 
+def _ignore_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # as in a background job of a script
+
+
+def test_ctrl_c_and_sigterm_stop_serve_even_when_its_launcher_ignored_sigint(tmp_path) -> None:
+    """Started from a non-interactive shell's background job, a process inherits SIGINT
+    ignored (Python keeps it so); `serve` still stops on Ctrl-C, and on SIGTERM (`docker
+    stop`) through the same clean stop, exit code 0 both times."""
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        serve = ["serve", "--port", "0", "--data-dir", str(tmp_path / "data")]
+        child = subprocess.Popen(
+            [sys.executable, "-m", "app.cli.main", *serve],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL,
+            text=True,
+            cwd=ROOT,
+            preexec_fn=_ignore_sigint,
+        )
+        try:
+            lines = lines_until(child, "SmolVLA Playground at ", timeout_s=120)
+            served = int(lines[-1].split("http://localhost:")[1].split()[0])
+            child.send_signal(sig)
+            rc = child.wait(timeout=60)
+        finally:
+            child.kill()
+        assert rc == 0, (sig, rc)
+        assert not _port_busy("127.0.0.1", served)
+
+
 def test_missing_opengl_gets_a_clear_message() -> None:
     env = {k: v for k, v in os.environ.items() if k != "PYOPENGL_PLATFORM"}
     env["MUJOCO_GL"] = "osmesa"  # no OSMesa here: MuJoCo cannot load GL

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import errno
 import logging
+import signal
 import socket
 import sys
 import time
@@ -82,6 +83,19 @@ def _port_busy(host: str, port: int) -> bool:
     return False
 
 
+def _stop_on_signals() -> None:
+    """Ctrl-C (SIGINT) and `kill` / `docker stop` (SIGTERM) both end `run` through its clean
+    stop. SIGINT is reset to Python's handler because a launcher may have left it ignored (a
+    background job of a non-interactive shell starts with SIGINT ignored, and Python keeps an
+    ignored SIGINT), and SIGTERM would otherwise kill the process without `app.stop()`."""
+
+    def stop(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, stop)
+
+
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     _check_bindable(args.host, args.port)
@@ -121,6 +135,7 @@ def run(args: argparse.Namespace) -> int:
     )
     if busy and app.port != args.port:
         print(f"port {args.port} is busy; serving on port {app.port} instead", flush=True)
+    _stop_on_signals()
     app.start()
     print(f"SmolVLA Playground at {app.url}  (Ctrl-C to stop)", flush=True)
     if generated:
