@@ -17,6 +17,7 @@ COMMANDS = (
     "app.cli.demos",
     "app.cli.finetune",
     "app.cli.diagnose",
+    "app.cli.pretrain",
 )
 
 

@@ -1,0 +1,143 @@
+"""`smolvla-playground pretrain`: a `small` SmolVLA base whose vision encoder already
+knows where the cubes are (`policy.train.vision`), for `finetune --policy DIR`.
+
+1. Renders: the scripted expert runs domain-randomised episodes of `pick_place` (each colour)
+   and `stack`; every `--stride`-th tick both cameras are rendered (256 px) and every cube's
+   centre is projected into them (`scenes.camera`). Kept in `OUT/views.npz` (reused on a rerun).
+2. Pretraining: SmolVLM's vision encoder and connector learn which of the 64 visual tokens
+   holds each cube; the last 10% of the episodes are held out and scored.
+3. `OUT/pretrained_model`: a random `small` SmolVLA with that encoder (frozen) and connector.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from app.errors import CliError
+
+#: The tasks the renders cycle through (episode i runs TASKS[i % 4]).
+TASKS = ("pick_place(red)", "pick_place(green)", "pick_place(blue)", "stack(red,blue)")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "pretrain",
+        help="pretrain a small SmolVLA's vision encoder to find the cubes (sim renders)",
+        description=__doc__.splitlines()[0],
+    )
+    p.add_argument("--out", type=Path, required=True, help="directory to write")
+    p.add_argument("--episodes", type=int, default=200, help="expert episodes rendered")
+    p.add_argument("--stride", type=int, default=3, help="render every N-th tick (default 3)")
+    p.add_argument("--seed", type=int, default=20_000, help="seed of the first episode")
+    p.add_argument("--steps", type=int, default=4000, help="pretraining steps (batch 32)")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="render processes")
+    p.add_argument("--json", action="store_true", help="print a JSON summary as the last line")
+    p.set_defaults(func=run)
+
+
+def episode_views(seed: int, stride: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(images uint8 (2K, 256, 256, 3), uv (2K, 3, 2) [px], visible (2K, 3)) of one randomised
+    expert episode: K sampled ticks, top then wrist for each."""
+    import app  # noqa: F401  (selects MUJOCO_GL=egl before mujoco loads)
+    from app.cli.demos import TickLog
+    from app.runtime.rollout import run_episode
+    from policy.expert.scripted import ScriptedExpert
+    from scenes.camera import project
+    from scenes.env import TabletopEnv
+    from scenes.randomize import random_options
+    from scenes.render import CameraRenderer
+    from scenes.tabletop import CAMERAS, CUBE_COLORS
+    from scenes.tasks import TaskSpec
+
+    env = TabletopEnv(random_options(np.random.default_rng(10_000 + seed)))
+    task = TaskSpec.parse(TASKS[seed % len(TASKS)]).build()
+    log = TickLog()
+    run_episode(env, task, ScriptedExpert(env.model), seed=seed, on_tick=log)
+    renderer = CameraRenderer(env.model)
+    bodies = [env.model.body(f"cube_{c}").id for c in CUBE_COLORS]
+    images, uvs, seen = [], [], []
+    try:
+        for qpos in log.qpos[::stride]:
+            frames = renderer.render(qpos, CAMERAS)
+            cubes = renderer.data.xpos[bodies]  # (3, 3) [m]
+            for cam in CAMERAS:
+                uv, inside = project(renderer.model, renderer.data, cam, cubes, 256, 256)
+                images.append(frames[cam])
+                uvs.append(uv)
+                seen.append(inside)
+    finally:
+        renderer.close()
+    return np.stack(images), np.stack(uvs).astype(np.float32), np.stack(seen)
+
+
+def _render_all(args: argparse.Namespace, path: Path) -> None:
+    from policy.train.vision import CubeViews
+
+    seeds = range(args.seed, args.seed + args.episodes)
+    parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    with ProcessPoolExecutor(max(1, args.workers), mp_context=get_context("spawn")) as pool:
+        jobs = pool.map(episode_views, seeds, [args.stride] * len(seeds))
+        for part in tqdm(jobs, total=len(seeds), desc="renders", unit="ep", file=sys.stderr):
+            parts.append(part)
+    views = CubeViews(*(np.concatenate(p) for p in zip(*parts, strict=True)))
+    tmp = path.with_name(path.stem + ".tmp.npz")
+    views.save(tmp)
+    tmp.rename(path)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.episodes < 10 or args.steps < 1 or args.stride < 1:
+        raise CliError("--episodes must be at least 10, --steps and --stride positive")
+    import torch
+
+    from policy.train.vision import CubeViews, localise, pretrain, write_base
+
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    views_path = out / "views.npz"
+    if not views_path.is_file():
+        _render_all(args, views_path)
+    views = CubeViews.load(views_path)
+    train, held = views.split(0.1)
+    render_s = time.perf_counter() - t0
+    bar = tqdm(total=args.steps, desc="pretrain vision", unit="step", file=sys.stderr)
+
+    def on_step(step: int, loss: float) -> None:
+        bar.update(1)
+        if step % 50 == 0:
+            bar.set_postfix(loss=f"{loss:.3f}")
+
+    torch.set_num_threads(max(1, args.workers))
+    finder = pretrain(train, steps=args.steps, on_step=on_step)
+    bar.close()
+    score = localise(finder, held)
+    base = write_base(out / "pretrained_model", finder)
+    summary = {
+        "views": len(views),
+        "held_out_views": len(held),
+        "cell_accuracy": round(score.cell_accuracy, 4),
+        "visible_accuracy": round(score.visible_accuracy, 4),
+        "median_error_px": round(score.median_error_px, 2),
+        "render_s": round(render_s, 1),
+        "wall_s": round(time.perf_counter() - t0, 1),
+        "base": str(base),
+    }
+    (out / "pretrain.json").write_text(json.dumps(summary, indent=2))
+    print(
+        f"held-out views: the cube's token right in {score.visible_accuracy:.0%} of visible "
+        f"cubes (median error {score.median_error_px:.1f} px of 256); base written to {base}"
+    )
+    if args.json:
+        print(json.dumps(summary))
+    return 0

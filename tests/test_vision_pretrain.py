@@ -1,0 +1,98 @@
+"""Vision pretraining: cube centres projected into the cameras land on the cubes' pixels, the
+labels name the token SmolVLA sees them in, and `pretrain` writes a `small` SmolVLA base
+that carries the pretrained encoder (frozen), loads offline and predicts actions."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from safetensors.torch import load_file
+
+from app.cli.main import main
+from policy.train.vision import CubeViews, targets
+from scenes.camera import project
+from scenes.env import TabletopEnv
+from scenes.render import CameraRenderer
+from scenes.tabletop import CAMERAS, CUBE_COLORS
+
+#: Cube centres [m] clear of the arm in its home pose, seen by both cameras.
+CLEAR = {"red": (0.26, -0.07), "green": (0.27, 0.0), "blue": (0.25, 0.07)}
+
+
+def test_a_projected_cube_centre_is_that_cubes_colour_in_both_cameras() -> None:
+    env = TabletopEnv()
+    env.reset(0, cube_xy={c: np.array(xy) for c, xy in CLEAR.items()})
+    renderer = CameraRenderer(env.model)
+    try:
+        frames = renderer.render(env.data.qpos.copy(), CAMERAS)
+        centres = np.array([env.cube_pos(c) for c in CUBE_COLORS])
+        for cam in CAMERAS:
+            uv, inside = project(renderer.model, renderer.data, cam, centres, 256, 256)
+            assert inside.all(), f"{cam}: a cube out of view at {uv}"
+            for k, (u, v) in enumerate(uv.round().astype(int)):
+                rgb = frames[cam][v - 1 : v + 2, u - 1 : u + 2].reshape(-1, 3).mean(0)
+                assert int(np.argmax(rgb)) == k, f"{cam}: {CUBE_COLORS[k]} centre shows {rgb}"
+        behind = np.array([[0.21, 0.0, 1.5]])  # above the top camera
+        assert not project(renderer.model, renderer.data, "top", behind, 256, 256)[1][0]
+    finally:
+        renderer.close()
+
+
+def test_labels_name_the_token_cell_or_none() -> None:
+    images = np.zeros((2, 256, 256, 3), np.uint8)
+    uv = np.array([[[0.0, 0.0], [255.0, 17.0], [40.0, 200.0]]] * 2, np.float32)
+    visible = np.array([[True, True, True], [True, False, True]])
+    cell, offset = targets(CubeViews(images, uv, visible), grid=8)
+    assert cell[0].tolist() == [0, 7, 6 * 8 + 1]  # 32 px cells: (row 0, col 7), (row 6, col 1)
+    assert cell[1, 1] == 64  # not visible: the "none" class
+    assert np.allclose(offset[0, 2].numpy(), [40 / 32 - 1, 200 / 32 - 6])
+
+
+@pytest.fixture(scope="module")
+def pretrained(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("pv") / "pv"
+    args = ["pretrain", "--out", str(out), "--episodes", "10", "--steps", "20"]
+    assert main([*args, "--workers", "2"]) == 0
+    return out
+
+
+def test_pretrain_vision_writes_a_base_with_its_encoder_frozen(pretrained: Path) -> None:
+    summary = json.loads((pretrained / "pretrain.json").read_text())
+    assert summary["views"] > 300 and summary["held_out_views"] > 20
+    assert 0.0 <= summary["cell_accuracy"] <= 1.0
+    base = pretrained / "pretrained_model"
+    config = json.loads((base / "config.json").read_text())
+    assert config["freeze_vision_encoder"] is True and config["train_expert_only"] is False
+    weights = load_file(str(base / "model.safetensors"))
+    vision = [k for k in weights if ".vision_model." in k]
+    assert vision, "no vision encoder in the base"
+    # the encoder is the pretrained one, not the random initialisation of a fresh `small`
+    from policy.smolvla.offline import build_random_pretrained
+
+    fresh = load_file(
+        str(build_random_pretrained(pretrained / "fresh", "small") / "model.safetensors")
+    )
+    assert any(not np.allclose(weights[k].numpy(), fresh[k].numpy()) for k in vision)
+
+
+def test_the_base_loads_offline_and_predicts_a_chunk_in_joint_units(pretrained: Path) -> None:
+    from policy.smolvla.backend import load_policy_spec
+    from policy.types import Observation
+    from scenes.so100 import so100_limits
+
+    env = TabletopEnv()
+    env.reset(1)
+    policy = load_policy_spec(str(pretrained / "pretrained_model"), env.model, fast=None)
+    renderer = CameraRenderer(env.model)
+    try:
+        images = renderer.render(env.data.qpos.copy(), CAMERAS)
+    finally:
+        renderer.close()
+    obs = Observation(0, env.joints(), "put the red cube in the bin", images)
+    chunk = policy.infer(obs).actions
+    lim = so100_limits()
+    assert chunk.shape == (50, 6) and np.isfinite(chunk).all()
+    assert ((chunk >= lim[:, 0] - 1e-3) & (chunk <= lim[:, 1] + 1e-3)).all()
