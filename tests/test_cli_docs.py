@@ -21,7 +21,7 @@ def synopsis(text: str) -> dict[str, set[str]]:
         m = re.match(r"smolvla-playground (\w+)", line)
         if m:
             current = m.group(1)
-            found[current] = set()
+            found.setdefault(current, set())  # a subcommand may have several forms
         if current is not None:
             found[current] |= set(re.findall(r"--[a-z][a-z-]*", line))
     return found

@@ -45,10 +45,10 @@ def test_labels_name_the_token_cell_or_none() -> None:
     images = np.zeros((2, 256, 256, 3), np.uint8)
     uv = np.array([[[0.0, 0.0], [255.0, 17.0], [40.0, 200.0]]] * 2, np.float32)
     visible = np.array([[True, True, True], [True, False, True]])
-    cell, offset = targets(CubeViews(images, uv, visible), grid=8)
+    cell, where = targets(CubeViews(images, uv, visible), grid=8)
     assert cell[0].tolist() == [0, 7, 6 * 8 + 1]  # 32 px cells: (row 0, col 7), (row 6, col 1)
     assert cell[1, 1] == 64  # not visible: the "none" class
-    assert np.allclose(offset[0, 2].numpy(), [40 / 32 - 1, 200 / 32 - 6])
+    assert np.allclose(where[0, 2].numpy(), [40 / 256, 200 / 256])  # in the whole image
 
 
 @pytest.fixture(scope="module")

@@ -1,7 +1,11 @@
 """`smolvla-playground diagnose`: a policy on recorded frames, open loop (predicted against
 recorded actions per joint, a PNG and one normalised error). Look here first when a trained
 policy fails in the sim: a large error on its own training data means units, camera mapping,
-normalisation or the state/action alignment are off, not the policy's skill."""
+normalisation or the state/action alignment are off, not the policy's skill.
+
+With `--task SPEC` instead of `--dataset`, it checks in the sim whether the policy looks at the
+scene: its first chunk against the scripted expert's over `--layouts` seeded layouts
+(`app.runtime.sensitivity`; a spread near 0 means it heads for one place whatever the layout)."""
 
 from __future__ import annotations
 
@@ -21,7 +25,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         description=__doc__.splitlines()[0],
     )
     p.add_argument("--policy", required=True, help="tiny | checkpoint PATH | Hub id")
-    p.add_argument("--dataset", type=Path, required=True, metavar="DIR", help="recorded dataset")
+    what = p.add_mutually_exclusive_group(required=True)
+    what.add_argument("--dataset", type=Path, metavar="DIR", help="recorded dataset")
+    what.add_argument(
+        "--task", metavar="SPEC", help="in the sim: does the first chunk follow the layout?"
+    )
+    p.add_argument("--layouts", type=int, default=16, help="with --task: seeded layouts (16)")
+    p.add_argument("--seed", type=int, default=5000, help="with --task: first layout seed (5000)")
     p.add_argument(
         "--episode", type=int, action="append", metavar="N", help="episode to check (repeat)"
     )
@@ -54,6 +64,8 @@ def run(args: argparse.Namespace) -> int:
         raise CliError("--stride and --max-frames must be >= 1")
     if args.horizon < 0:
         raise CliError("--horizon must be >= 0 (frames)")
+    if args.task is not None:
+        return _layouts(args)
     if not (args.dataset / "meta" / "info.json").is_file():
         raise CliError(f"{args.dataset} is not a LeRobot dataset (no meta/info.json)")
     env = TabletopEnv()
@@ -91,4 +103,54 @@ def run(args: argparse.Namespace) -> int:
     print(f"{'mean':<16} {result.error:6.3f}  over {len(result.frame)} frames; plot: {out}")
     if args.json:
         print(json.dumps({**result.summary(), "plot": str(out)}))
+    return 0
+
+
+def _layouts(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from app.errors import task_and_episodes
+    from app.runtime.policies import load_policy
+    from app.runtime.sensitivity import layout_sensitivity
+    from scenes.env import TabletopEnv
+
+    if args.layouts < 3:
+        raise CliError("--layouts must be at least 3")
+    task = task_and_episodes(args.task, args.layouts)
+    horizon = args.horizon or 30
+    policy = load_policy(
+        args.policy,
+        TabletopEnv().model,
+        inference=args.inference,
+        wait=True,
+        say=lambda text: print(text, file=sys.stderr, flush=True),
+    )
+    bar = tqdm(total=args.layouts, desc="layouts", unit="layout", file=sys.stderr)
+    try:
+        result = layout_sensitivity(
+            policy,
+            task,
+            range(args.seed, args.seed + args.layouts),
+            horizon,
+            on_layout=lambda done, total: bar.update(done - bar.n),
+        )
+    except ValueError as e:
+        raise CliError(str(e)) from None
+    finally:
+        bar.close()
+    summary = result.summary()
+    print(f"{'joint':<16} spread vs expert  correlation  (chunk step {horizon}, first tick)")
+    for name in summary["spread"]:  # type: ignore[union-attr]
+        sp = summary["spread"][name]  # type: ignore[index]
+        r = summary["correlation"][name]  # type: ignore[index]
+        if sp is None:
+            print(f"{name:<16} {'-':>17}  {'-':>11}  (the expert holds it still)")
+        else:
+            print(f"{name:<16} {sp:17.2f}  {r:+11.2f}")
+    arm = summary["mean_arm_spread"]
+    verdict = "follows the layout" if arm >= 0.5 else "barely looks at the scene"
+    print(f"pan/lift/elbow spread {arm:.2f} of the expert's over {args.layouts} layouts: "
+          f"the first chunk {verdict}")  # fmt: skip
+    if args.json:
+        print(json.dumps(summary))
     return 0

@@ -7,7 +7,10 @@ pose, where only the image says where the cube is, it heads for the average plac
 (benchmarks/README.md, "Learning"). This module pretrains the encoder on labelled sim renders:
 for each camera image and each cube colour, which of SmolVLA's 64 visual tokens (an 8 x 8 grid
 of 16 px cells over the 128 px image, after SmolVLM's 2 x 2 pixel shuffle) holds the cube's
-centre, or none (out of view), and where in that cell. The head is a linear layer on the
+centre, or none (out of view), and where in the image that token says the cube is; and, from
+the mean of all tokens, where each visible cube is. So the features of the token holding a cube
+carry its absolute image position (SmolVLA's layers see token order only through a 1-D rotary
+position, not the 8 x 8 grid), and so do the tokens together. The heads are linear layers on the
 connector's output tokens, i.e. on exactly what SmolVLA's VLM layers receive.
 
 `write_base` puts the pretrained vision encoder and connector into an otherwise random
@@ -93,7 +96,7 @@ def preprocess(images: np.ndarray, size: str = SIZE) -> torch.Tensor:
 
 def targets(views: CubeViews, grid: int) -> tuple[torch.Tensor, torch.Tensor]:
     """(cell (N, C) long: token index row * grid + col, `grid**2` when not visible;
-    offset (N, C, 2) float in [0, 1) within the cell) of every cube in every view.
+    where (N, C, 2) float: (u, v) / image size, in [0, 1]) of every cube in every view.
 
     Assumes square images resized without padding (256 -> 128 here)."""
     h, w = views.images.shape[1:3]
@@ -103,14 +106,14 @@ def targets(views: CubeViews, grid: int) -> tuple[torch.Tensor, torch.Tensor]:
     col = np.clip(np.floor(pos[..., 0]), 0, grid - 1)
     row = np.clip(np.floor(pos[..., 1]), 0, grid - 1)
     cell = np.where(views.visible, row * grid + col, grid * grid).astype(np.int64)
-    offset = np.stack([pos[..., 0] - col, pos[..., 1] - row], axis=-1).clip(0, 1)
-    return torch.from_numpy(cell), torch.from_numpy(offset.astype(np.float32))
+    where = (views.uv / w).clip(0, 1).astype(np.float32)
+    return torch.from_numpy(cell), torch.from_numpy(where)
 
 
 class CubeFinder(nn.Module):
     """SmolVLM's vision encoder and connector with a per-token head: for each of C colours a
-    logit that this token holds the cube, and its (u, v) offset in the cell; plus a learned
-    "not in view" logit per colour."""
+    logit that this token holds the cube and where (u, v in [0, 1]) it says the cube is; a
+    learned "not in view" logit per colour; and where each cube is from the mean token."""
 
     def __init__(self, colors: int, size: str = SIZE, cache_dir: Path | None = None) -> None:
         super().__init__()
@@ -123,31 +126,35 @@ class CubeFinder(nn.Module):
         self.colors = colors
         self.head = nn.Linear(width, colors * 3)
         self.null = nn.Parameter(torch.zeros(colors))
+        self.pooled = nn.Linear(width, colors * 2)
 
-    def forward(self, pixels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """pixels (B, 3, S, S) -> (logits (B, C, T + 1), offsets (B, C, T, 2))."""
+    def forward(self, pixels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """pixels (B, 3, S, S) -> (logits (B, C, T + 1), where per token (B, C, T, 2), where
+        from the mean token (B, C, 2))."""
         tokens = self.connector(self.vision_model(pixel_values=pixels).last_hidden_state)
         out = self.head(tokens)  # (B, T, 3C)
         b, t, _ = out.shape
         c = self.colors
         logits = out[..., :c].transpose(1, 2)  # (B, C, T)
         logits = torch.cat([logits, self.null.expand(b, c).unsqueeze(-1)], dim=-1)
-        offsets = torch.sigmoid(out[..., c:].view(b, t, c, 2).transpose(1, 2))
-        return logits, offsets
+        where = torch.sigmoid(out[..., c:].view(b, t, c, 2).transpose(1, 2))
+        pooled = torch.sigmoid(self.pooled(tokens.mean(1)).view(b, c, 2))
+        return logits, where, pooled
 
 
 def _loss(
-    finder: CubeFinder, pixels: torch.Tensor, cell: torch.Tensor, offset: torch.Tensor
+    finder: CubeFinder, pixels: torch.Tensor, cell: torch.Tensor, where: torch.Tensor
 ) -> torch.Tensor:
-    logits, offsets = finder(pixels)
+    logits, per_token, pooled = finder(pixels)
     ce = nn.functional.cross_entropy(logits.flatten(0, 1), cell.flatten())
     t = logits.shape[-1] - 1
     seen = cell < t  # (B, C)
     if not seen.any():
         return ce
     idx = cell.clamp(max=t - 1)[..., None, None].expand(-1, -1, 1, 2)
-    picked = offsets.gather(2, idx).squeeze(2)  # (B, C, 2)
-    return ce + 4.0 * nn.functional.l1_loss(picked[seen], offset[seen])
+    picked = per_token.gather(2, idx).squeeze(2)  # (B, C, 2)
+    l1 = nn.functional.l1_loss
+    return ce + 4.0 * (l1(picked[seen], where[seen]) + l1(pooled[seen], where[seen]))
 
 
 @dataclass(frozen=True)
@@ -168,14 +175,11 @@ def localise(finder: CubeFinder, views: CubeViews, batch: int = 64) -> Localisat
     t = grid * grid
     cells, uvs = [], []
     for i in range(0, len(views), batch):
-        logits, offsets = finder(preprocess(views.images[i : i + batch]))
+        logits, per_token, _ = finder(preprocess(views.images[i : i + batch]))
         best = logits.argmax(-1)  # (B, C)
         idx = best.clamp(max=t - 1)[..., None, None].expand(-1, -1, 1, 2)
-        off = offsets.gather(2, idx).squeeze(2).numpy()
-        b = best.numpy()
-        uv = np.stack([b % grid + off[..., 0], b // grid + off[..., 1]], -1)
-        cells.append(b)
-        uvs.append(uv * views.images.shape[2] / grid)
+        cells.append(best.numpy())
+        uvs.append(per_token.gather(2, idx).squeeze(2).numpy() * views.images.shape[2])
     pred = np.concatenate(cells)
     uv = np.concatenate(uvs)
     truth = cell.numpy()
@@ -203,7 +207,7 @@ def pretrain(
     rng = np.random.default_rng(seed)
     finder = CubeFinder(views.uv.shape[1], cache_dir=cache_dir)
     pixels = torch.cat([preprocess(views.images[i : i + 256]) for i in range(0, len(views), 256)])
-    cell, offset = targets(views, grid_side())
+    cell, where = targets(views, grid_side())
     opt = torch.optim.AdamW(finder.parameters(), lr=lr, weight_decay=1e-4)
     warm = max(1, steps // 20)
     sched = torch.optim.lr_scheduler.LambdaLR(
@@ -213,7 +217,7 @@ def pretrain(
     finder.train()
     for step in range(steps):
         idx = torch.from_numpy(rng.integers(0, len(views), batch_size))
-        loss = _loss(finder, pixels[idx], cell[idx], offset[idx])
+        loss = _loss(finder, pixels[idx], cell[idx], where[idx])
         opt.zero_grad()
         loss.backward()
         opt.step()
