@@ -14,6 +14,9 @@ Prints a table and writes `results/<name>.json` and `<name>.png` (success agains
 minutes; minutes are the run's wall time on this shared 2-core VM, pro rata per step).
 
     .venv/bin/python benchmarks/learning_starter.py --demos 30 --base small --save-every 1000
+    .venv/bin/smolvla-playground pretrain --out pv   # then, on its vision-pretrained base:
+    .venv/bin/python benchmarks/learning_starter.py --base pv/pretrained_model --steps 6000 \
+        --work benchmarks/out/pretrained --name learning_pretrained --label "pretrained vision"
 """
 
 from __future__ import annotations
@@ -135,6 +138,7 @@ def main() -> None:
     ap.add_argument("--held-out-seed", type=int, default=5000)
     ap.add_argument("--work", type=Path, default=ROOT / "benchmarks" / "out" / "starter")
     ap.add_argument("--name", default="learning_starter", help="results/<name>.json and .png")
+    ap.add_argument("--label", default="", help="the plot's name for the base (default: --base)")
     args = ap.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
     log = args.work / "log.txt"
@@ -143,7 +147,9 @@ def main() -> None:
     RESULTS.mkdir(parents=True, exist_ok=True)
     out = {"started": started, "args": {k: str(v) for k, v in vars(args).items()}, "rows": rows}
     (RESULTS / f"{args.name}.json").write_text(json.dumps(out, indent=2))
-    title = f"{args.base} from scratch, {args.demos} demos x 3 colours, pick_place"
+    title = (
+        f"{args.label or args.base + ' from scratch'}, {args.demos} demos x 3 colours, pick_place"
+    )
     plot(rows, RESULTS / f"{args.name}.png", title)
     print("| step | train min | held-out success | red | green | blue | lifted: instructed / "
           "other / none |\n|---|---|---|---|---|---|---|")  # fmt: skip

@@ -39,7 +39,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--episodes", type=int, default=200, help="expert episodes rendered")
     p.add_argument("--stride", type=int, default=3, help="render every N-th tick (default 3)")
     p.add_argument("--seed", type=int, default=20_000, help="seed of the first episode")
-    p.add_argument("--steps", type=int, default=4000, help="pretraining steps (batch 32)")
+    p.add_argument("--steps", type=int, default=3000, help="pretraining steps (batch 32)")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="render processes")
     p.add_argument("--json", action="store_true", help="print a JSON summary as the last line")
     p.set_defaults(func=run)
