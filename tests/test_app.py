@@ -10,6 +10,7 @@ import sys
 import time
 import urllib.request
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -63,6 +64,19 @@ def test_commanded_joint_reaches_the_streamed_pose(playground: Playground) -> No
     assert np.linalg.norm(playground.sim.latest().xpos[jaw] - start) > 0.05
 
 
+def _serve(port: int, data_dir: Path, **popen: Any) -> subprocess.Popen:
+    """`smolvla-playground serve --port PORT` in a child process, its stdout piped."""
+    serve = ["serve", "--port", str(port), "--data-dir", str(data_dir)]
+    return subprocess.Popen(
+        [sys.executable, "-m", "app.cli.main", *serve],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+        cwd=ROOT,
+        **popen,
+    )
+
+
 def test_busy_port_moves_to_the_next_one_and_says_so(tmp_path) -> None:
     """`serve --port P` with P taken: the terminal says which port it serves on instead, and
     the page is there."""
@@ -71,14 +85,7 @@ def test_busy_port_moves_to_the_next_one_and_says_so(tmp_path) -> None:
         s.listen()
         port = s.getsockname()[1]
         assert _port_busy("127.0.0.1", port)
-        serve = ["serve", "--port", str(port), "--data-dir", str(tmp_path / "data")]
-        child = subprocess.Popen(
-            [sys.executable, "-m", "app.cli.main", *serve],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.DEVNULL,
-            text=True,
-            cwd=ROOT,
-        )
+        child = _serve(port, tmp_path / "data")
         try:
             lines = lines_until(child, "SmolVLA Playground at ", timeout_s=120)
             moved = [line for line in lines if "is busy" in line]
@@ -106,15 +113,7 @@ def test_ctrl_c_and_sigterm_stop_serve_even_when_its_launcher_ignored_sigint(tmp
     ignored (Python keeps it so); `serve` still stops on Ctrl-C, and on SIGTERM (`docker
     stop`) through the same clean stop, exit code 0 both times."""
     for sig in (signal.SIGINT, signal.SIGTERM):
-        serve = ["serve", "--port", "0", "--data-dir", str(tmp_path / "data")]
-        child = subprocess.Popen(
-            [sys.executable, "-m", "app.cli.main", *serve],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.DEVNULL,
-            text=True,
-            cwd=ROOT,
-            preexec_fn=_ignore_sigint,
-        )
+        child = _serve(0, tmp_path / "data", preexec_fn=_ignore_sigint)
         try:
             lines = lines_until(child, "SmolVLA Playground at ", timeout_s=120)
             served = int(lines[-1].split("http://localhost:")[1].split()[0])

@@ -55,23 +55,9 @@ def _check(args: argparse.Namespace) -> Any:
     return task
 
 
-class TickLog:
-    """`on_tick` hook: the sim state, measured joints and commanded targets of every tick."""
-
-    def __init__(self) -> None:
-        self.qpos: list[np.ndarray] = []  # (nq,) each
-        self.states: list[np.ndarray] = []  # (6,) SO-100 units
-        self.actions: list[np.ndarray] = []  # (6,) SO-100 units
-
-    def __call__(self, env: Any, action: np.ndarray | None, obs: Any) -> None:
-        self.qpos.append(env.data.qpos.copy())
-        self.states.append(env.joints())
-        self.actions.append(env.target() if action is None else np.asarray(action, float))
-
-
 def run(args: argparse.Namespace) -> int:
     task = _check(args)
-    from app.runtime.rollout import run_episode
+    from app.runtime.rollout import TickLog, run_episode
     from policy.data.writer import DatasetWriter
     from policy.expert.scripted import ScriptedExpert
     from scenes.env import TabletopEnv

@@ -49,8 +49,7 @@ def episode_views(seed: int, stride: int) -> tuple[np.ndarray, np.ndarray, np.nd
     """(images uint8 (2K, 256, 256, 3), uv (2K, 3, 2) [px], visible (2K, 3)) of one randomised
     expert episode: K sampled ticks, top then wrist for each."""
     import app  # noqa: F401  (selects MUJOCO_GL=egl before mujoco loads)
-    from app.cli.demos import TickLog
-    from app.runtime.rollout import run_episode
+    from app.runtime.rollout import TickLog, run_episode
     from policy.expert.scripted import ScriptedExpert
     from scenes.camera import project
     from scenes.env import TabletopEnv

@@ -59,6 +59,22 @@ class EpisodeResult:
             raise ValueError(f"inconsistent tick counts in {self}")
 
 
+class TickLog:
+    """`on_tick` hook: the sim state, measured joints and commanded targets of every tick."""
+
+    def __init__(self) -> None:
+        self.qpos: list[np.ndarray] = []  # (nq,) each
+        self.states: list[np.ndarray] = []  # (6,) SO-100 units
+        self.actions: list[np.ndarray] = []  # (6,) SO-100 units
+
+    def __call__(
+        self, env: TabletopEnv, action: np.ndarray | None, obs: Observation | None
+    ) -> None:
+        self.qpos.append(env.data.qpos.copy())
+        self.states.append(env.joints())
+        self.actions.append(env.target() if action is None else np.asarray(action, float))
+
+
 def run_episode(
     env: TabletopEnv,
     task: Task,

@@ -20,8 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from app.cli.demos import TickLog
-from app.runtime.rollout import run_episode
+from app.runtime.rollout import TickLog, run_episode
 from policy.expert.scripted import ScriptedExpert
 from policy.features import FEATURE_NAMES
 from policy.types import Observation, Policy
