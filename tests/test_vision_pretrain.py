@@ -54,12 +54,24 @@ def test_labels_name_the_token_cell_or_none() -> None:
 @pytest.fixture(scope="module")
 def pretrained(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("pv") / "pv"
-    args = ["pretrain", "--out", str(out), "--episodes", "10", "--steps", "20"]
+    args = [
+        "pretrain",
+        "--out",
+        str(out),
+        "--episodes",
+        "10",
+        "--steps",
+        "20",
+        "--ground-steps",
+        "20",
+    ]
     assert main([*args, "--workers", "2"]) == 0
     return out
 
 
-def test_pretrain_vision_writes_a_base_with_its_encoder_frozen(pretrained: Path) -> None:
+def test_pretrain_writes_a_base_with_its_encoder_frozen_and_its_language_grounded(
+    pretrained: Path,
+) -> None:
     summary = json.loads((pretrained / "pretrain.json").read_text())
     assert summary["views"] > 300 and summary["held_out_views"] > 20
     assert 0.0 <= summary["cell_accuracy"] <= 1.0
@@ -76,6 +88,15 @@ def test_pretrain_vision_writes_a_base_with_its_encoder_frozen(pretrained: Path)
         str(build_random_pretrained(pretrained / "fresh", "small") / "model.safetensors")
     )
     assert any(not np.allclose(weights[k].numpy(), fresh[k].numpy()) for k in vision)
+    # the same random start (the action expert, which pretraining never touches, is equal) ...
+    expert = [k for k in weights if ".lm_expert." in k]
+    assert expert and all(np.array_equal(weights[k].numpy(), fresh[k].numpy()) for k in expert)
+    # ... but the VLM layers were trained by the language grounding
+    text = [k for k in weights if ".text_model.layers." in k]
+    assert any(not np.allclose(weights[k].numpy(), fresh[k].numpy()) for k in text)
+    for key in ("ground_median_error_px", "ground_within_cube", "ground_closest_is_named"):
+        assert key in summary
+    assert 0.0 <= summary["ground_closest_is_named"] <= 1.0
 
 
 def test_the_base_loads_offline_and_predicts_a_chunk_in_joint_units(pretrained: Path) -> None:

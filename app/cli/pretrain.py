@@ -4,9 +4,12 @@ knows where the cubes are (`policy.train.vision`), for `finetune --policy DIR`.
 1. Renders: the scripted expert runs domain-randomised episodes of `pick_place` (each colour)
    and `stack`; every `--stride`-th tick both cameras are rendered (256 px) and every cube's
    centre is projected into them (`scenes.camera`). Kept in `OUT/views.npz` (reused on a rerun).
-2. Pretraining: SmolVLM's vision encoder and connector learn which of the 64 visual tokens
-   holds each cube; the last 10% of the episodes are held out and scored.
-3. `OUT/pretrained_model`: a random `small` SmolVLA with that encoder (frozen) and connector.
+2. Vision: SmolVLM's vision encoder and connector learn which of the 64 visual tokens holds
+   each cube; the last 10% of the episodes are held out and scored.
+3. Language (`--ground-steps`, `policy.train.grounding`): in a `small` SmolVLA carrying that
+   encoder (frozen), the VLM layers learn to say, from a random task instruction's tokens,
+   where the cube it names is in both cameras; scored on the same held-out episodes.
+4. `OUT/pretrained_model`: that SmolVLA (a random action expert), for `finetune --policy`.
 """
 
 from __future__ import annotations
@@ -16,7 +19,9 @@ import json
 import os
 import sys
 import time
+from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
+from contextlib import contextmanager
 from multiprocessing import get_context
 from pathlib import Path
 
@@ -39,7 +44,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--episodes", type=int, default=200, help="expert episodes rendered")
     p.add_argument("--stride", type=int, default=3, help="render every N-th tick (default 3)")
     p.add_argument("--seed", type=int, default=20_000, help="seed of the first episode")
-    p.add_argument("--steps", type=int, default=3000, help="pretraining steps (batch 32)")
+    p.add_argument("--steps", type=int, default=3000, help="vision pretraining steps (batch 32)")
+    p.add_argument(
+        "--ground-steps",
+        type=int,
+        default=3000,
+        help="language grounding steps of the VLM layers (batch 32; 0: none)",
+    )
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="render processes")
     p.add_argument("--json", action="store_true", help="print a JSON summary as the last line")
     p.set_defaults(func=run)
@@ -79,6 +90,22 @@ def episode_views(seed: int, stride: int) -> tuple[np.ndarray, np.ndarray, np.nd
     return np.stack(images), np.stack(uvs).astype(np.float32), np.stack(seen)
 
 
+@contextmanager
+def _bar(steps: int, desc: str) -> Iterator[Callable[[int, float], None]]:
+    """A tqdm bar of `steps` training steps; yields the `on_step(step, loss)` that moves it."""
+    bar = tqdm(total=steps, desc=desc, unit="step", file=sys.stderr)
+
+    def on_step(step: int, loss: float) -> None:
+        bar.update(1)
+        if step % 50 == 0:
+            bar.set_postfix(loss=f"{loss:.3f}")
+
+    try:
+        yield on_step
+    finally:
+        bar.close()
+
+
 def _render_all(args: argparse.Namespace, path: Path) -> None:
     from policy.train.vision import CubeViews
 
@@ -95,11 +122,15 @@ def _render_all(args: argparse.Namespace, path: Path) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.episodes < 10 or args.steps < 1 or args.stride < 1:
-        raise CliError("--episodes must be at least 10, --steps and --stride positive")
+    if args.episodes < 10 or args.steps < 1 or args.stride < 1 or args.ground_steps < 0:
+        raise CliError(
+            "--episodes must be at least 10, --steps and --stride positive, --ground-steps >= 0"
+        )
     import torch
 
-    from policy.train.vision import CubeViews, localise, pretrain, write_base
+    from policy.smolvla.offline import save_pretrained_model
+    from policy.train.grounding import Grounder
+    from policy.train.vision import CubeViews, localise, make_base, pretrain
 
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
@@ -110,24 +141,30 @@ def run(args: argparse.Namespace) -> int:
     views = CubeViews.load(views_path)
     train, held = views.split(0.1)
     render_s = time.perf_counter() - t0
-    bar = tqdm(total=args.steps, desc="pretrain vision", unit="step", file=sys.stderr)
-
-    def on_step(step: int, loss: float) -> None:
-        bar.update(1)
-        if step % 50 == 0:
-            bar.set_postfix(loss=f"{loss:.3f}")
-
     torch.set_num_threads(max(1, args.workers))
-    finder = pretrain(train, steps=args.steps, on_step=on_step)
-    bar.close()
+    with _bar(args.steps, "pretrain vision") as on_step:
+        finder = pretrain(train, steps=args.steps, on_step=on_step)
     score = localise(finder, held)
-    base = write_base(out / "pretrained_model", finder)
+    policy, pre, post = make_base(finder)
+    grounding: dict[str, float] = {}
+    if args.ground_steps:
+        grounder = Grounder(policy, pre)
+        with _bar(args.ground_steps, "ground language") as on_step:
+            grounder.train(train, steps=args.ground_steps, on_step=on_step)
+        g = grounder.score(held)
+        grounding = {
+            "ground_median_error_px": round(g.median_error_px, 2),
+            "ground_within_cube": round(g.within_cube, 4),
+            "ground_closest_is_named": round(g.closest_is_named, 4),
+        }
+    base = save_pretrained_model(out / "pretrained_model", policy, pre, post)
     summary = {
         "views": len(views),
         "held_out_views": len(held),
         "cell_accuracy": round(score.cell_accuracy, 4),
         "visible_accuracy": round(score.visible_accuracy, 4),
         "median_error_px": round(score.median_error_px, 2),
+        **grounding,
         "render_s": round(render_s, 1),
         "wall_s": round(time.perf_counter() - t0, 1),
         "base": str(base),
@@ -135,8 +172,15 @@ def run(args: argparse.Namespace) -> int:
     (out / "pretrain.json").write_text(json.dumps(summary, indent=2))
     print(
         f"held-out views: the cube's token right in {score.visible_accuracy:.0%} of visible "
-        f"cubes (median error {score.median_error_px:.1f} px of 256); base written to {base}"
+        f"cubes (median error {score.median_error_px:.1f} px of 256)"
     )
+    if grounding:
+        print(
+            f"held-out views, a random instruction: the named cube is the one its tokens point "
+            f"at in {grounding['ground_closest_is_named']:.0%} (median error "
+            f"{grounding['ground_median_error_px']:.1f} px of 256)"
+        )
+    print(f"base written to {base}")
     if args.json:
         print(json.dumps(summary))
     return 0

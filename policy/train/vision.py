@@ -32,6 +32,8 @@ from typing import Any
 import numpy as np
 import torch
 from lerobot.policies.common.vla_utils import resize_with_pad
+from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+from lerobot.processor import PolicyProcessorPipeline
 from torch import nn
 from transformers import AutoConfig, SmolVLMForConditionalGeneration
 
@@ -66,9 +68,10 @@ class CubeViews:
     def __len__(self) -> int:
         return len(self.images)
 
-    def split(self, held_out: float) -> tuple[CubeViews, CubeViews]:
-        """(first 1 - held_out, last held_out) of the views, in order."""
-        cut = len(self) - max(1, round(held_out * len(self)))
+    def split(self, held_out: float, align: int = 2) -> tuple[CubeViews, CubeViews]:
+        """(first 1 - held_out, last held_out) of the views, in order; the cut falls on a
+        multiple of `align` (2: a tick's top and wrist views stay together)."""
+        cut = len(self) - max(align, round(held_out * len(self) / align) * align)
         a = CubeViews(self.images[:cut], self.uv[:cut], self.visible[:cut])
         b = CubeViews(self.images[cut:], self.uv[cut:], self.visible[cut:])
         return a, b
@@ -192,6 +195,15 @@ def localise(finder: CubeFinder, views: CubeViews, batch: int = 64) -> Localisat
     )
 
 
+def warmup_cosine(opt: torch.optim.Optimizer, steps: int) -> torch.optim.lr_scheduler.LambdaLR:
+    """The learning rate of `opt` warmed up linearly over 5% of `steps`, then cosine to 0."""
+    warm = max(1, steps // 20)
+    return torch.optim.lr_scheduler.LambdaLR(
+        opt,
+        lambda s: min(1.0, (s + 1) / warm) * 0.5 * (1 + math.cos(math.pi * min(1.0, s / steps))),
+    )
+
+
 def pretrain(
     views: CubeViews,
     steps: int = 3000,
@@ -209,11 +221,7 @@ def pretrain(
     pixels = torch.cat([preprocess(views.images[i : i + 256]) for i in range(0, len(views), 256)])
     cell, where = targets(views, grid_side())
     opt = torch.optim.AdamW(finder.parameters(), lr=lr, weight_decay=1e-4)
-    warm = max(1, steps // 20)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt,
-        lambda s: min(1.0, (s + 1) / warm) * 0.5 * (1 + math.cos(math.pi * min(1.0, s / steps))),
-    )
+    sched = warmup_cosine(opt, steps)
     finder.train()
     for step in range(steps):
         idx = torch.from_numpy(rng.integers(0, len(views), batch_size))
@@ -228,29 +236,35 @@ def pretrain(
     return finder
 
 
-def write_base(
-    out_dir: Path,
+def make_base(
     finder: CubeFinder,
     dataset_stats: dict[str, dict[str, Any]] | None = None,
     lr: float = 1e-3,
+    train_expert_only: bool = False,
     cache_dir: Path | None = None,
     seed: int = 0,
-) -> Path:
-    """A `small` SmolVLA `pretrained_model` at `out_dir`: random weights except the vision
-    encoder and connector, which come from `finder`; the vision encoder frozen, the VLM layers
-    and the action expert trained at `lr` by `finetune --policy out_dir`."""
+) -> tuple[SmolVLAPolicy, PolicyProcessorPipeline, PolicyProcessorPipeline]:
+    """A `small` SmolVLA (policy, preprocessor, postprocessor): random weights except the
+    vision encoder and connector, which come from `finder`. The vision encoder is frozen;
+    `finetune --policy` trains the action expert at `lr`, and the VLM layers too unless
+    `train_expert_only`."""
     config = make_smolvla_config(
         build_smolvlm_dir(SIZE, cache_dir),
         SIZE,
         freeze_vision_encoder=True,
-        train_expert_only=False,
+        train_expert_only=train_expert_only,
         optimizer_lr=lr,
     )
     policy, pre, post = make_random_policy(config, dataset_stats, seed)
     vlm = policy.model.vlm_with_expert.get_vlm_model()
     vlm.vision_model.load_state_dict(finder.vision_model.state_dict())
     vlm.connector.load_state_dict(finder.connector.state_dict())
-    return save_pretrained_model(out_dir, policy, pre, post)
+    return policy, pre, post
+
+
+def write_base(out_dir: Path, finder: CubeFinder, **kwargs: Any) -> Path:
+    """`make_base(finder, **kwargs)` saved as a lerobot `pretrained_model` at `out_dir`."""
+    return save_pretrained_model(out_dir, *make_base(finder, **kwargs))
 
 
 __all__ = [
@@ -258,8 +272,10 @@ __all__ = [
     "CubeViews",
     "Localisation",
     "localise",
+    "make_base",
     "preprocess",
     "pretrain",
     "targets",
+    "warmup_cosine",
     "write_base",
 ]
