@@ -10,7 +10,7 @@ from lerobot.policies.smolvla.modeling_smolvla import make_att_2d_masks
 from lerobot.policies.smolvla.smolvlm_with_expert import apply_rope
 
 from policy.smolvla.offline import build_smolvlm_dir, make_random_policy, make_smolvla_config
-from policy.train.grounding import instructions, prefix, prefix_streams, tokenize
+from policy.train.pretrain.grounding import instructions, prefix, prefix_streams, tokenize
 from scenes.tabletop import CUBE_COLORS
 
 

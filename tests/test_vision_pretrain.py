@@ -12,7 +12,7 @@ import pytest
 from safetensors.torch import load_file
 
 from app.cli.main import main
-from policy.train.vision import CubeViews, targets
+from policy.train.pretrain.vision import CubeViews, targets
 from scenes.camera import project
 from scenes.env import TabletopEnv
 from scenes.render import CameraRenderer

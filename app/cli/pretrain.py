@@ -1,14 +1,15 @@
-"""`smolvla-playground pretrain`: a `small` SmolVLA base whose vision encoder already
-knows where the cubes are (`policy.train.vision`), for `finetune --policy DIR`.
+"""`smolvla-playground pretrain`: a `small` SmolVLA base that already sees where the cubes
+are and which one an instruction names (`policy.train.pretrain`), for `finetune --policy DIR`.
 
 1. Renders: the scripted expert runs domain-randomised episodes of `pick_place` (each colour)
    and `stack`; every `--stride`-th tick both cameras are rendered (256 px) and every cube's
    centre is projected into them (`scenes.camera`). Kept in `OUT/views.npz` (reused on a rerun).
 2. Vision: SmolVLM's vision encoder and connector learn which of the 64 visual tokens holds
    each cube; the last 10% of the episodes are held out and scored.
-3. Language (`--ground-steps`, `policy.train.grounding`): in a `small` SmolVLA carrying that
-   encoder (frozen), the VLM layers learn to say, from a random task instruction's tokens,
-   where the cube it names is in both cameras; scored on the same held-out episodes.
+3. Language (`--ground-steps`, `policy.train.pretrain.grounding`): in a `small` SmolVLA
+   carrying that encoder (frozen), the VLM layers learn to say, from a random task
+   instruction's tokens, where the cube it names is in both cameras; scored on the same
+   held-out episodes.
 4. `OUT/pretrained_model`: that SmolVLA (a random action expert), for `finetune --policy`.
 """
 
@@ -107,7 +108,7 @@ def _bar(steps: int, desc: str) -> Iterator[Callable[[int, float], None]]:
 
 
 def _render_all(args: argparse.Namespace, path: Path) -> None:
-    from policy.train.vision import CubeViews
+    from policy.train.pretrain.vision import CubeViews
 
     seeds = range(args.seed, args.seed + args.episodes)
     parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
@@ -129,8 +130,8 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from policy.smolvla.offline import save_pretrained_model
-    from policy.train.grounding import Grounder
-    from policy.train.vision import CubeViews, localise, make_base, pretrain
+    from policy.train.pretrain.grounding import Grounder
+    from policy.train.pretrain.vision import CubeViews, localise, make_base, pretrain
 
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)

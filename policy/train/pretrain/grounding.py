@@ -1,14 +1,14 @@
 """Teach a small SmolVLA's VLM layers which cube an instruction names, before `lerobot-train`.
 
-With its vision encoder pretrained (`policy.train.vision`), a small SmolVLA trained on demos of
-one colour learns to reach that cube on new layouts, but trained on all three colours it heads
-for the average place: its randomly initialised VLM layers never learn, from a few dozen demos,
-to bind the colour word of "put the blue cube in the bin" to the visual tokens of the blue cube
-(benchmarks/README.md, "Learning, fifth session"). SmolVLA's own base gets that binding from
-SmolVLM's image-text pretraining; offline we have none, so this module makes a small one: on
-labelled sim renders (both cameras of one tick, as SmolVLA sees them), with a random task
-instruction, the VLM layers must say where the cube to pick is (and for `stack`, the cube to
-place it on) in both images, from the instruction's tokens alone.
+With its vision encoder pretrained (`policy.train.pretrain.vision`), a small SmolVLA trained on
+demos of one colour learns to reach that cube on new layouts, but trained on all three colours
+it heads for the average place: its randomly initialised VLM layers never learn, from a few
+dozen demos, to bind the colour word of "put the blue cube in the bin" to the visual tokens of
+the blue cube (benchmarks/README.md, "Learning, fifth session"). SmolVLA's own base gets that
+binding from SmolVLM's image-text pretraining; offline we have none, so this module makes a
+small one: on labelled sim renders (both cameras of one tick, as SmolVLA sees them), with a
+random task instruction, the VLM layers must say where the cube to pick is (and for `stack`,
+the cube to place it on) in both images, from the instruction's tokens alone.
 
 The heads read the residual stream *entering* each of the VLM's later layers at the
 instruction's tokens (mean over the instruction): SmolVLA's action expert attends to every VLM
@@ -35,7 +35,7 @@ from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TO
 from torch import nn
 
 from policy.features import CAMERAS, image_key
-from policy.train.vision import CubeViews, preprocess, warmup_cosine
+from policy.train.pretrain.vision import CubeViews, preprocess, warmup_cosine
 from scenes.tabletop import CUBE_COLORS
 from scenes.tasks import PickPlace, Stack
 
