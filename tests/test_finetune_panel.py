@@ -67,6 +67,28 @@ def test_start_without_datasets_is_refused(panel_env) -> None:
     assert messages[-1][0] == "warning" and "Tick at least one dataset" in messages[-1][1]
 
 
+def test_a_pretrain_base_is_offered_with_its_recipe(panel_env) -> None:
+    from policy.smolvla.offline import build_random_pretrained
+    from policy.train.recipe import DEFAULT, PRETRAINED
+
+    panel, data, messages, _ = panel_env
+    build_random_pretrained(data / "pv" / "pretrained_model", "small")
+    (data / "pv" / "pretrain.json").write_text("{}")
+    (data / "half").mkdir()  # a pretrain that never finished: no base offered
+    (data / "half" / "pretrain.json").write_text("{}")
+    panel.refresh()
+    assert [o for o in panel.base.options if o.startswith("pretrained:")] == ["pretrained: pv"]
+    assert panel.steps.value == DEFAULT.steps
+    panel.base.value = "pretrained: pv"
+    assert (panel.steps.value, panel.batch.value) == (PRETRAINED.steps, PRETRAINED.batch_size)
+    minutes = round(PRETRAINED.expected_wall_s(PRETRAINED.steps, PRETRAINED.batch_size) / 60)
+    assert f"about {minutes} min" in panel.expected.content
+    assert panel._bases["pretrained: pv"] == str(data / "pv" / "pretrained_model")
+    panel.base.value = panel.base.options[0]  # back to tiny: its recipe again
+    assert panel.steps.value == DEFAULT.steps
+    assert not messages
+
+
 @pytest.mark.slow
 def test_finetune_from_the_panel_then_use_and_evaluate(panel_env, monkeypatch) -> None:
     import policy.train.job as finetune

@@ -3,7 +3,9 @@
 The browser only ever sends a label from `policy_choices(data_dir)`; the label -> spec map
 (`scripted`, `tiny`, or a checkpoint path found under the data directory) stays here on the
 server. A finetune run dir is any `<data_dir>/<run>` or `<data_dir>/runs/<run>` holding
-`checkpoints/last/pretrained_model/config.json`.
+`checkpoints/last/pretrained_model/config.json`; a pretrained base (`smolvla-playground
+pretrain --out <data_dir>/<name>`) is a `<data_dir>/<name>` holding `pretrain.json` and
+`pretrained_model/`.
 """
 
 from __future__ import annotations
@@ -33,6 +35,21 @@ def find_checkpoints(data_dir: str | Path) -> dict[str, Path]:
     ]
     runs.sort(key=lambda r: r.stat().st_mtime, reverse=True)
     return {str(r.relative_to(base)): r for r in runs}
+
+
+def find_pretrained(data_dir: str | Path) -> dict[str, Path]:
+    """Base label (its dir under `data_dir`) -> `pretrained_model` dir written by `pretrain`,
+    newest first."""
+    base = Path(data_dir)
+    found = [
+        p
+        for p in base.glob("*/pretrained_model")
+        if (p.parent / "pretrain.json").is_file()
+        and (p / "config.json").is_file()
+        and (p / "model.safetensors").is_file()
+    ]
+    found.sort(key=lambda p: p.stat().st_mtime, reverse=True)
+    return {str(p.parent.relative_to(base)): p for p in found}
 
 
 def policy_choices(data_dir: str | Path) -> dict[str, str]:

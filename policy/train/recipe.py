@@ -50,6 +50,10 @@ DEFAULT: Final = Recipe()
 #: never learn where a cube is). Not yet a recipe that succeeds: on 30 demos of each colour it
 #: scored 0 of 30 held-out layouts (benchmarks/README.md, "Learning, fourth session").
 SMALL: Final = Recipe(steps=6000, train_backbone=True, step_s=0.30)
+#: A `small` base written by `smolvla-playground pretrain` (vision and language pretrained):
+#: lerobot-train keeps the base's own settings (lr 1e-3, vision encoder frozen); this gives the
+#: steps and batch size the Finetune panel starts from and the time it expects.
+PRETRAINED: Final = Recipe(steps=6000, step_s=0.33)
 RECIPES: Final = {"tiny": DEFAULT, "small": SMALL}
 
 
@@ -59,4 +63,4 @@ def recipe_for(base: str) -> Recipe:
     return RECIPES.get(base, DEFAULT)
 
 
-__all__ = ["DEFAULT", "RECIPES", "SMALL", "Recipe", "recipe_for"]
+__all__ = ["DEFAULT", "PRETRAINED", "RECIPES", "SMALL", "Recipe", "recipe_for"]

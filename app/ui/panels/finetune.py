@@ -32,6 +32,7 @@ from app.limits import BATCH_SIZE_MAX, EVAL_EPISODES_MAX, FINETUNE_STEPS_MAX, LO
 from app.runtime.catalog import (
     RUNS_DIR,
     find_checkpoints,
+    find_pretrained,
     policy_choices,
     quick_eval,
     task_for_instruction,
@@ -41,6 +42,7 @@ from app.runtime.policy_runtime import PolicyRuntime
 from app.ui.text import md_escape
 from policy.net import hub_offline
 from policy.train.recipe import DEFAULT as RECIPE
+from policy.train.recipe import PRETRAINED, Recipe
 
 if TYPE_CHECKING:
     from policy.train.job import FinetuneJob, FinetuneProgress
@@ -84,6 +86,7 @@ class FinetunePanel:
         self._ds_boxes: dict[str, viser.GuiCheckboxHandle] = {}
         self._ds_tasks: dict[str, tuple[str, ...]] = {}
         self._bases: dict[str, str] = {}
+        self._pretrained: set[str] = set()  # bases written by `pretrain`
         self._policies: dict[str, str] = {}
         self._busy = threading.Lock()  # one load / eval at a time
         self._loss_sent: tuple[int, int] = (-1, -1)  # (loss, success) points sent
@@ -140,8 +143,9 @@ class FinetunePanel:
             self.eval_button = gui.add_button("Quick evaluation")
             self.eval_result = gui.add_markdown("")
         teach, gate = Right.TEACH, self.gate
-        for handle in (self.base, self.policy, self.eval_episodes, self.eval_every):
+        for handle in (self.policy, self.eval_episodes, self.eval_every):
             gate.value(handle, teach)
+        gate.value(self.base, teach, lambda _: self._base_changed())
         for handle in (self.steps, self.batch):  # the expected time follows the settings
             gate.value(handle, teach, lambda _: self._update_expected())
         gate.button(self.start_button, teach, lambda _: self._start(), action="finetune")
@@ -179,7 +183,10 @@ class FinetunePanel:
                 self._ds_boxes[d.name] = box
                 self._ds_tasks[d.name] = d.tasks
         runs = {f"checkpoint: {k}": str(v) for k, v in find_checkpoints(self.data_dir).items()}
-        self._bases = {TINY: "tiny", **runs, **({HUB_BASE: HUB_BASE} if hub_online() else {})}
+        pre = {f"pretrained: {k}": str(v) for k, v in find_pretrained(self.data_dir).items()}
+        hub = {HUB_BASE: HUB_BASE} if hub_online() else {}
+        self._bases = {TINY: "tiny", **pre, **runs, **hub}
+        self._pretrained = set(pre.values())
         self.base.options = tuple(self._bases)
         self._policies = policy_choices(self.data_dir)
         current = self.gate.read(self.policy)
@@ -238,8 +245,20 @@ class FinetunePanel:
             target=self._watch, args=(job,), name="finetune-watch", daemon=True
         ).start()
 
-    def _expected_text(self, steps: int, batch: int) -> str:
-        minutes = RECIPE.expected_wall_s(steps, batch) / 60
+    def _recipe(self) -> Recipe:
+        """The recipe of the chosen base: `PRETRAINED` for a `pretrain` base, else `RECIPE`."""
+        base = self._bases.get(str(self.gate.read(self.base)))
+        return PRETRAINED if base in self._pretrained else RECIPE
+
+    def _base_changed(self) -> None:
+        """A new base brings its recipe's steps and batch size (and so the expected time)."""
+        recipe = self._recipe()
+        self.steps.value, self.batch.value = recipe.steps, recipe.batch_size
+        self.eval_every.value = recipe.steps // 3
+        self._update_expected()
+
+    def _expected_text(self, steps: int, batch: int, recipe: Recipe = RECIPE) -> str:
+        minutes = recipe.expected_wall_s(steps, batch) / 60
         return f"expected: about {minutes:.0f} min on a quiet 2-core CPU (plus sim evaluations)"
 
     def _update_expected(self) -> None:
@@ -248,7 +267,7 @@ class FinetunePanel:
             batch = int(finite_in(self.gate.read(self.batch), 1, BATCH_SIZE_MAX))
         except ValueError:
             return
-        self.expected.content = self._expected_text(steps, batch)
+        self.expected.content = self._expected_text(steps, batch, self._recipe())
 
     def _eval_settings(self, dataset: str) -> dict[str, object]:
         """In-sim evaluation while training: on the task the first dataset demonstrates."""
