@@ -67,9 +67,9 @@ def test_start_without_datasets_is_refused(panel_env) -> None:
     assert messages[-1][0] == "warning" and "Tick at least one dataset" in messages[-1][1]
 
 
-def test_a_pretrain_base_is_offered_with_its_recipe(panel_env) -> None:
+def test_the_starter_and_pretrain_bases_are_offered_with_their_recipes(panel_env) -> None:
     from policy.smolvla.offline import build_random_pretrained
-    from policy.train.recipe import DEFAULT, PRETRAINED
+    from policy.train.recipe import DEFAULT, FEW_SHOT, PRETRAINED
 
     panel, data, messages, _ = panel_env
     build_random_pretrained(data / "pv" / "pretrained_model", "small")
@@ -84,6 +84,10 @@ def test_a_pretrain_base_is_offered_with_its_recipe(panel_env) -> None:
     minutes = round(PRETRAINED.expected_wall_s(PRETRAINED.steps, PRETRAINED.batch_size) / 60)
     assert f"about {minutes} min" in panel.expected.content
     assert panel._bases["pretrained: pv"] == str(data / "pv" / "pretrained_model")
+    panel.base.value = "starter (SmolVLA trained here)"  # few-shot from the shipped starter
+    assert panel._bases[panel.base.value] == "starter"
+    assert panel.steps.value == FEW_SHOT.steps
+    assert FEW_SHOT.expected_wall_s(FEW_SHOT.steps, FEW_SHOT.batch_size) <= 600
     panel.base.value = panel.base.options[0]  # back to tiny: its recipe again
     assert panel.steps.value == DEFAULT.steps
     assert not messages

@@ -56,7 +56,11 @@ def test_catalogue_lists_checkpoints_by_label(tmp_path: Path) -> None:
     (pm.parent.parent / "last").symlink_to("000002")
     assert find_checkpoints(data) == {"runs/r1": data / "runs" / "r1"}
     choices = policy_choices(data)
-    assert list(choices)[:2] == ["scripted (expert)", "tiny (random SmolVLA)"]
+    assert list(choices)[:3] == [
+        "scripted (expert)",
+        "starter (SmolVLA trained here)",
+        "tiny (random SmolVLA)",
+    ]
     assert choices["checkpoint: runs/r1"] == str(data / "runs" / "r1")
     shutil.rmtree(data / "runs")
     assert find_checkpoints(data) == {}

@@ -77,7 +77,7 @@ def test_pretrain_writes_a_base_with_its_encoder_frozen_and_its_language_grounde
     assert 0.0 <= summary["cell_accuracy"] <= 1.0
     base = pretrained / "pretrained_model"
     config = json.loads((base / "config.json").read_text())
-    assert config["freeze_vision_encoder"] is True and config["train_expert_only"] is False
+    assert config["freeze_vision_encoder"] is True and config["train_expert_only"] is True
     weights = load_file(str(base / "model.safetensors"))
     vision = [k for k in weights if ".vision_model." in k]
     assert vision, "no vision encoder in the base"

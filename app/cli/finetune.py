@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from app.errors import CliError
-from policy.train.recipe import DEFAULT, SMALL, recipe_for
+from policy.train.recipe import DEFAULT, FEW_SHOT, SMALL, recipe_for
 
 if TYPE_CHECKING:
     from tqdm import tqdm
@@ -40,14 +40,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--policy",
         default="tiny",
-        help="base: tiny | small (from scratch) | checkpoint PATH | Hub id (default tiny)",
+        help="base: tiny | small (from scratch) | starter (shipped, few-shot) | checkpoint PATH"
+        " | Hub id (default tiny)",
     )
     p.add_argument(
         "--steps",
         type=int,
         default=None,
         help=f"optimizer steps (default: the base's recipe, {DEFAULT.steps} for tiny, "
-        f"{SMALL.steps} for small)",
+        f"{SMALL.steps} for small, {FEW_SHOT.steps} for starter)",
     )
     p.add_argument("--batch-size", type=int, default=None, help=f"(default {DEFAULT.batch_size})")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="new run directory")

@@ -146,7 +146,9 @@ def run(args: argparse.Namespace) -> int:
     with _bar(args.steps, "pretrain vision") as on_step:
         finder = pretrain(train, steps=args.steps, on_step=on_step)
     score = localise(finder, held)
-    policy, pre, post = make_base(finder)
+    # grounded, the VLM stays frozen in finetune (the action expert learns to read it): 11/30
+    # held-out against 5/30 with the VLM trained too (benchmarks/README.md, sixth session)
+    policy, pre, post = make_base(finder, train_expert_only=args.ground_steps > 0)
     grounding: dict[str, float] = {}
     if args.ground_steps:
         grounder = Grounder(policy, pre)

@@ -1,10 +1,11 @@
 """Policies by name, for the CLI and the UI: `load_policy(spec, model)` returns a `Policy`.
 
-`spec` is `scripted` (the built-in IK expert), `tiny` (a tiny SmolVLA built offline with random
-weights, for classrooms without weights), a local checkpoint directory (lerobot's
-`pretrained_model` layout, or a training run's output directory), or a Hugging Face Hub id such
-as `lerobot/smolvla_base` (online users only). With `policy_server="HOST:PORT"`, the checkpoint
-is loaded and run by lerobot's own async policy server instead of in this process.
+`spec` is `scripted` (the built-in IK expert), `starter` (a small SmolVLA trained by this
+project, shipped with it), `tiny` (a tiny SmolVLA built offline with random weights), a local
+checkpoint directory (lerobot's `pretrained_model` layout, or a training run's output
+directory), or a Hugging Face Hub id such as `lerobot/smolvla_base` (online users only). With
+`policy_server="HOST:PORT"`, the checkpoint is loaded and run by lerobot's own async policy
+server instead of in this process.
 
 SmolVLA runs lerobot's stock path until our fast path (`policy.smolvla.fast.accelerate`, the default
 `inference="fast"` on a CPU) has warmed up in the background; `inference="stock"` keeps lerobot's
@@ -25,11 +26,13 @@ from policy.types import Policy
 #: Names `load_policy` knows besides paths and Hub ids -> their label in the UI's lists.
 BUILTIN: Final = {
     "scripted": "scripted (expert)",
+    "starter": "starter (SmolVLA trained here)",
     "tiny": "tiny (random SmolVLA)",
 }
 #: What each built-in is, for `--help`.
 BUILTIN_HELP: Final = {
     "scripted": "the scripted IK expert (privileged: reads the cube poses)",
+    "starter": "a small SmolVLA trained by this project on expert demos (pick_place)",
     "tiny": "a tiny SmolVLA built offline with random weights (for trying the loop)",
 }
 INFERENCE_HELP: Final = (

@@ -294,7 +294,8 @@ def load_policy_spec(
     cache_dir: str | Path | None = None,
     fast: str | None = DEFAULT_FAST,
 ) -> Policy:
-    """`scripted`, `tiny`, a checkpoint path or a Hub id -> a `Policy` for the scene `model`.
+    """`scripted`, `tiny`, `starter`, a checkpoint path or a Hub id -> a `Policy` for the scene
+    `model`.
 
     The cameras the checkpoint needs must exist in `model`; errors name the problem. `fast`:
     the SmolVLA fast-path preset (see `SmolVLABackend`), None for stock.
@@ -309,6 +310,12 @@ def load_policy_spec(
     if spec == "tiny":
         return SmolVLABackend.load(
             tiny_checkpoint(cache_dir), scene_cameras=cameras, name="tiny", fast=fast
+        )
+    if spec == "starter":
+        from policy.smolvla.starter import starter_checkpoint
+
+        return SmolVLABackend.load(
+            starter_checkpoint(cache_dir), scene_cameras=cameras, name="starter", fast=fast
         )
     return SmolVLABackend.load(spec, scene_cameras=cameras, fast=fast)
 

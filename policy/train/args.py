@@ -25,7 +25,8 @@ SCRATCH_BASES: Final = ("tiny", "small")
 
 
 def base_args(policy: str, device: str, cache_dir: Path | None) -> list[str]:
-    """`--policy.*` arguments for the base `policy` (`tiny` | `small` | PATH | HUB_ID)."""
+    """`--policy.*` arguments for the base `policy` (`tiny` | `small` | `starter` | PATH |
+    HUB_ID)."""
     common = ["--policy.push_to_hub=false", f"--policy.device={device}"]
     if policy in SCRATCH_BASES:
         vlm = build_smolvlm_dir(policy, cache_dir)
@@ -42,12 +43,22 @@ def base_args(policy: str, device: str, cache_dir: Path | None) -> list[str]:
         ]
     if is_hub_id(policy):
         return [f"--policy.path={policy}", *common]
-    ckpt = resolve_checkpoint(policy)
+    ckpt = base_checkpoint(policy, cache_dir)
     from policy.smolvla.backend import ensure_vlm_dir
 
     # a clear error for a malformed config before the trainer starts
     ensure_vlm_dir(str(read_config(ckpt).get("vlm_model_name", "")))
     return [f"--policy.path={ckpt}", *common]
+
+
+def base_checkpoint(policy: str, cache_dir: Path | None) -> Path:
+    """The local `pretrained_model` dir of a checkpoint base: `starter` (the shipped starter,
+    `policy.smolvla.starter`) or a PATH."""
+    if policy == "starter":
+        from policy.smolvla.starter import starter_checkpoint
+
+        return starter_checkpoint(cache_dir)
+    return resolve_checkpoint(policy)
 
 
 def _processor_stats(ckpt: Path, which: str) -> dict[str, np.ndarray]:
@@ -76,4 +87,4 @@ def check_trained_stats(ckpt: Path, dataset_root: Path) -> None:
                 )
 
 
-__all__ = ["SCRATCH_BASES", "base_args", "check_trained_stats"]
+__all__ = ["SCRATCH_BASES", "base_args", "base_checkpoint", "check_trained_stats"]

@@ -33,10 +33,9 @@ from policy.smolvla.checkpoint import (
     check_features,
     is_hub_id,
     read_config,
-    resolve_checkpoint,
 )
 from policy.smolvla.offline import DEFAULT_CACHE
-from policy.train.args import SCRATCH_BASES, base_args, check_trained_stats
+from policy.train.args import SCRATCH_BASES, base_args, base_checkpoint, check_trained_stats
 from policy.train.data import (
     FinetuneError,
     NoEpisodesError,
@@ -184,7 +183,8 @@ class FinetuneJob:
                 if c in infos[0].cameras
             }
         elif req.policy not in SCRATCH_BASES:
-            mapping = check_features(read_config(resolve_checkpoint(req.policy)), infos[0].cameras)
+            base = base_checkpoint(req.policy, req.cache_dir)
+            mapping = check_features(read_config(base), infos[0].cameras)
             rename = {IMAGE_PREFIX + c: k for c, k in mapping.items() if k != IMAGE_PREFIX + c}
         self._lock.acquire(f"pid {os.getpid()}, out {req.out_dir}")
         try:

@@ -54,13 +54,17 @@ SMALL: Final = Recipe(steps=6000, train_backbone=True, step_s=0.30)
 #: lerobot-train keeps the base's own settings (lr 1e-3, vision encoder frozen); this gives the
 #: steps and batch size the Finetune panel starts from and the time it expects.
 PRETRAINED: Final = Recipe(steps=6000, step_s=0.33)
-RECIPES: Final = {"tiny": DEFAULT, "small": SMALL}
+#: Few-shot from the shipped starter (`finetune --policy starter`, its settings kept: VLM
+#: frozen, lr 1e-3): at most 10 minutes of one core.
+FEW_SHOT: Final = Recipe(steps=1500, step_s=0.33)
+RECIPES: Final = {"tiny": DEFAULT, "small": SMALL, "starter": FEW_SHOT}
 
 
 def recipe_for(base: str) -> Recipe:
-    """The recipe of a from-scratch base (`tiny`, `small`); a checkpoint or Hub base keeps the
-    settings it was trained with, and gets `DEFAULT`'s steps and batch size."""
+    """The recipe of a from-scratch base (`tiny`, `small`) or of the shipped `starter`; a
+    checkpoint or Hub base keeps the settings it was trained with (so does the starter), and
+    gets the recipe's steps and batch size (`DEFAULT`'s for a checkpoint PATH or Hub id)."""
     return RECIPES.get(base, DEFAULT)
 
 
-__all__ = ["DEFAULT", "PRETRAINED", "RECIPES", "SMALL", "Recipe", "recipe_for"]
+__all__ = ["DEFAULT", "FEW_SHOT", "PRETRAINED", "RECIPES", "SMALL", "Recipe", "recipe_for"]

@@ -42,7 +42,7 @@ from app.runtime.policy_runtime import PolicyRuntime
 from app.ui.text import md_escape
 from policy.net import hub_offline
 from policy.train.recipe import DEFAULT as RECIPE
-from policy.train.recipe import PRETRAINED, Recipe
+from policy.train.recipe import FEW_SHOT, PRETRAINED, Recipe
 
 if TYPE_CHECKING:
     from policy.train.job import FinetuneJob, FinetuneProgress
@@ -52,6 +52,7 @@ log = logging.getLogger(__name__)
 PANEL_EVAL_EPISODES: Final = 3  # seeded sim episodes per in-training evaluation
 
 TINY: Final = "tiny (offline, from scratch)"
+STARTER: Final = "starter (SmolVLA trained here)"
 HUB_BASE: Final = "lerobot/smolvla_base"
 POLL_S: Final = 0.5  # [s] between progress refreshes
 
@@ -185,7 +186,7 @@ class FinetunePanel:
         runs = {f"checkpoint: {k}": str(v) for k, v in find_checkpoints(self.data_dir).items()}
         pre = {f"pretrained: {k}": str(v) for k, v in find_pretrained(self.data_dir).items()}
         hub = {HUB_BASE: HUB_BASE} if hub_online() else {}
-        self._bases = {TINY: "tiny", **pre, **runs, **hub}
+        self._bases = {TINY: "tiny", STARTER: "starter", **pre, **runs, **hub}
         self._pretrained = set(pre.values())
         self.base.options = tuple(self._bases)
         self._policies = policy_choices(self.data_dir)
@@ -246,8 +247,11 @@ class FinetunePanel:
         ).start()
 
     def _recipe(self) -> Recipe:
-        """The recipe of the chosen base: `PRETRAINED` for a `pretrain` base, else `RECIPE`."""
+        """The recipe of the chosen base: `FEW_SHOT` from the starter, `PRETRAINED` for a
+        `pretrain` base, else `RECIPE`."""
         base = self._bases.get(str(self.gate.read(self.base)))
+        if base == "starter":
+            return FEW_SHOT
         return PRETRAINED if base in self._pretrained else RECIPE
 
     def _base_changed(self) -> None:

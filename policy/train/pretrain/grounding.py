@@ -253,6 +253,8 @@ class Grounder:
         torch.manual_seed(seed)
         rng = np.random.default_rng(seed)
         ticks_all = np.arange(0, len(views), len(CAMERAS))
+        for p in self.trained:  # a base saved with train_expert_only has them frozen
+            p.requires_grad_(True)
         params = self.trained + list(self.heads.parameters())
         opt = torch.optim.AdamW(params, lr=lr, weight_decay=1e-4)
         sched = warmup_cosine(opt, steps)

@@ -1,0 +1,55 @@
+"""The starter policy: a `small` SmolVLA trained by this project, shipped with it (about 2 MB).
+
+Trained offline on this kind of CPU by `benchmarks/learning_starter.py` (scripted-expert demos
+of `pick_place` in every colour, a vision encoder pretrained on labelled sim renders by
+`smolvla-playground pretrain`, then `lerobot-train`); what it scores is in `MODEL_DIR/card.json`
+and benchmarks/README.md. The shipped config names the SmolVLM directory of the machine that
+trained it, so `starter_checkpoint()` makes a copy that names this machine's (built offline).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from pathlib import Path
+from typing import Final
+
+from policy.smolvla.checkpoint import CheckpointError
+from policy.smolvla.offline import DEFAULT_CACHE, build_smolvlm_dir
+
+MODEL_DIR: Final = Path(__file__).with_name("starter_model")  # a lerobot `pretrained_model`
+SIZE: Final = "small"
+
+
+def _digest(directory: Path) -> str:
+    h = hashlib.sha256()
+    for f in sorted(directory.iterdir()):
+        h.update(f.name.encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()[:12]
+
+
+def starter_checkpoint(cache_dir: str | Path | None = None) -> Path:
+    """A loadable copy of the shipped starter (`pretrained_model` dir) in `cache_dir`."""
+    if not (MODEL_DIR / "model.safetensors").is_file():
+        raise CheckpointError(f"the starter policy is missing from this install ({MODEL_DIR})")
+    base = Path(cache_dir or DEFAULT_CACHE)
+    out = base / f"smolvla-starter-{_digest(MODEL_DIR)}"
+    if (out / "model.safetensors").is_file():
+        return out
+    vlm = build_smolvlm_dir(SIZE, base)
+    tmp = base / f"{out.name}.tmp{os.getpid()}"
+    shutil.copytree(MODEL_DIR, tmp, dirs_exist_ok=True)
+    config = json.loads((tmp / "config.json").read_text())
+    config["vlm_model_name"] = str(vlm)
+    (tmp / "config.json").write_text(json.dumps(config, indent=4))
+    if out.exists():  # another process finished first
+        shutil.rmtree(tmp)
+    else:
+        tmp.rename(out)
+    return out
+
+
+__all__ = ["MODEL_DIR", "starter_checkpoint"]
