@@ -8,7 +8,8 @@ between runs + `PolicyRuntime` (its `ThreadWorker`, which renders both cameras i
 policy's worker rendered, as the app does (`--ui-view separate`: renders its own as well, the
 app before it shared them). The checkpoint is a SmolVLA with
 random weights, built once and cached (`policy.smolvla.backend.random_checkpoint`): `--size
-full` (SmolVLM2-500M shapes) or `--size tiny` (quick development runs).
+full` (SmolVLM2-500M shapes) or `--size tiny` (quick development runs); or `--size starter`,
+the trained `small` policy `serve --policy starter` runs.
 
 For each `--inference` name (`stock`: lerobot's own path, or a preset of
 `policy.smolvla.fast.accelerate.PRESETS`), repeated `--repeats` times in alternation (A B A B ...):
@@ -52,6 +53,7 @@ import platform
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -105,15 +107,23 @@ class TimedPolicy:
     same request's `TimedPrepare` appended."""
 
     def __init__(self, policy: Policy, log: Timings) -> None:
-        if isinstance(policy, ContinuingPolicy):  # wrapping would hide `infer_after`
-            raise TypeError(f"{policy.name} continues queued actions; TimedPolicy cannot wrap it")
         self.policy, self.log = policy, log
         self.name, self.chunk_size = policy.name, policy.chunk_size
         self.cameras, self.needs_cubes = policy.cameras, policy.needs_cubes
 
     def infer(self, obs: Observation) -> ActionChunk:
+        return self._timed(lambda: self.policy.infer(obs))
+
+    def infer_after(self, obs: Observation, queued: np.ndarray) -> ActionChunk:
+        """As the worker calls it on a `ContinuingPolicy`; a plain `infer` for one that is not."""
+        if isinstance(self.policy, ContinuingPolicy):
+            inner = self.policy
+            return self._timed(lambda: inner.infer_after(obs, queued))
+        return self.infer(obs)
+
+    def _timed(self, call: Callable[[], ActionChunk]) -> ActionChunk:
         t0 = time.perf_counter()
-        chunk = self.policy.infer(obs)
+        chunk = call()
         entry = {"infer_s": time.perf_counter() - t0}
         entry.update({f"{k}_s": v for k, v in chunk.timings.items()})
         self.log[-1].update(entry)
@@ -303,7 +313,12 @@ def summarise(runs: list[dict[str, Any]], limit_s: float) -> dict[str, Any]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--size", choices=("full", "tiny"), default="full", help="random SmolVLA")
+    ap.add_argument(
+        "--size",
+        choices=("full", "tiny", "starter"),
+        default="full",
+        help="random SmolVLA (full, tiny) or the shipped starter policy (trained weights)",
+    )
     ap.add_argument(
         "--inference",
         nargs="+",
@@ -338,8 +353,12 @@ def main() -> None:
         ap.error(str(e))
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
 
-    checkpoint = random_checkpoint(args.size)  # built once, before timing anything
-    spec = "tiny" if args.size == "tiny" else str(checkpoint)
+    if args.size == "starter":
+        spec = "starter"  # the trained `small` SmolVLA shipped in policy/smolvla/starter_model
+    elif args.size == "tiny":
+        spec = "tiny"
+    else:
+        spec = str(random_checkpoint(args.size))  # built once, before timing anything
     env = TabletopEnv()
     env.reset(args.seed)
     events: list[SimEvent] = []
