@@ -120,6 +120,14 @@ def test_an_incomplete_dataset_is_refused_with_what_it_lacks(
     ]
 
 
+@pytest.mark.parametrize("lr", [0.0, -1e-4, float("nan"), 2.0])
+def test_a_bad_learning_rate_is_refused(dataset: Path, cache: Path, tmp_path: Path, lr) -> None:
+    from policy.train.job import FinetuneError
+
+    with pytest.raises(FinetuneError, match="learning rate"):
+        _request((dataset,), tmp_path / "run", cache, lr=lr)
+
+
 @pytest.mark.slow
 def test_finetune_five_steps_and_the_checkpoint_loads(
     dataset: Path, cache: Path, tmp_path: Path
@@ -130,10 +138,12 @@ def test_finetune_five_steps_and_the_checkpoint_loads(
     from policy.types import Observation
 
     out = tmp_path / "run"
-    job = FinetuneJob(_request((dataset,), out, cache), lock_path=tmp_path / "lock")
+    job = FinetuneJob(_request((dataset,), out, cache, lr=3e-4), lock_path=tmp_path / "lock")
     job.start()
     p = job.wait(600)
     assert p.state == "done", f"{p.error}\n" + "\n".join(p.log_tail)
+    config = json.loads((p.checkpoint / "config.json").read_text())
+    assert config["optimizer_lr"] == pytest.approx(3e-4)  # --lr beats the recipe's
     assert p.step == 5 and [s for s, _ in p.loss] == [1, 2, 3, 4, 5] and p.eta_s == 0.0
     assert all(np.isfinite(loss) for _, loss in p.loss)
     assert p.checkpoint == out / "checkpoints" / "last" / "pretrained_model"

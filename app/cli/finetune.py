@@ -51,6 +51,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         f"{SMALL.steps} for small, {FEW_SHOT.steps} for starter)",
     )
     p.add_argument("--batch-size", type=int, default=None, help=f"(default {DEFAULT.batch_size})")
+    p.add_argument(
+        "--lr",
+        type=float,
+        default=None,
+        help="peak learning rate (default: the base's; a checkpoint keeps the one it had)",
+    )
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="new run directory")
     p.add_argument("--save-freq", type=int, default=0, help="steps between checkpoints (0: ~4)")
     p.add_argument(
@@ -118,6 +124,7 @@ def run(args: argparse.Namespace) -> int:
             steps=args.steps,
             batch_size=args.batch_size,
             out_dir=args.out,
+            lr=args.lr,
             save_freq=args.save_freq,
             device=args.device or _default_device(),
             num_processes=args.num_processes,

@@ -59,6 +59,7 @@ class FinetuneRequest:
     steps: int
     batch_size: int
     out_dir: Path
+    lr: float | None = None  # peak learning rate; None = the base's (its recipe or its config)
     save_freq: int = 0  # [steps] between checkpoints; 0 = about 4 per run
     log_freq: int = 1  # [steps] between log lines (each gives a loss point)
     device: str = "cpu"
@@ -78,6 +79,8 @@ class FinetuneRequest:
             raise FinetuneError(
                 f"steps and batch size must be positive, got {self.steps}, {self.batch_size}"
             )
+        if self.lr is not None and not (0.0 < self.lr < 1.0):  # also refuses NaN
+            raise FinetuneError(f"learning rate must be in (0, 1), got {self.lr}")
         if self.save_freq < 0 or self.log_freq <= 0:
             raise FinetuneError(f"bad save_freq {self.save_freq} / log_freq {self.log_freq}")
         if self.eval_freq < 0 or self.eval_episodes < 1 or (self.num_processes or 1) < 1:
@@ -192,6 +195,8 @@ class FinetuneJob:
         except Exception:
             self._lock.release()
             raise
+        if req.lr is not None:  # after the base's own (the last value wins)
+            args.append(f"--policy.optimizer_lr={req.lr:g}")
         if rename:
             args.append(f"--rename_map={json.dumps(rename)}")
         self._t0 = time.monotonic()
