@@ -430,8 +430,9 @@ def main() -> None:
     stolen = ", ".join(f"{r['inference']} {r['cpu_steal_share']:.0%}" for r in runs)
     print(f"CPU stolen by the hypervisor per run: {stolen}")
     meta = {
-        "what": "app loop (SimThread + PolicyRuntime + CameraFeed) driven by a random-weight "
-        "SmolVLA for a fixed wall time",
+        "what": "app loop (SimThread + PolicyRuntime + CameraFeed) driven by "
+        + ("the trained starter" if args.size == "starter" else "a random-weight")
+        + " SmolVLA for a fixed wall time",
         "size": args.size,
         "checkpoint": spec,
         "instruction": args.instruction,
