@@ -35,7 +35,8 @@ COLOURS = {"red": 0, "green": 100, "blue": 300}  # first demo seed per colour
 
 
 def run(cmd: list[str], log: Path) -> str:
-    """Run a CLI command, its stderr appended to `log`; the last stdout line is returned."""
+    """Run a command, its stderr appended to `log`; the last stdout line ("" if none) is
+    returned."""
     with log.open("a") as f:
         f.write("$ " + " ".join(cmd) + "\n")
         f.flush()
@@ -43,7 +44,8 @@ def run(cmd: list[str], log: Path) -> str:
         f.write(proc.stdout)
     if proc.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}); see {log}")
-    return proc.stdout.strip().splitlines()[-1]
+    lines = proc.stdout.strip().splitlines()
+    return lines[-1] if lines else ""  # lerobot's own tools log on stderr only
 
 
 def evaluate(model: Path, colour: str, seed: int, n: int, cache: Path, log: Path) -> dict:

@@ -1,0 +1,117 @@
+"""Few-shot from the starter: does finetuning on N new demos of one task beat the starter, and
+`small` from scratch, on held-out layouts of that task, at the same CPU budget?
+
+Every step is the CLI a user runs, in a subprocess, skipped when its output exists in `--work`
+(so a run can be resumed):
+- `demos --task TASK --episodes N --seed --demo-seed` into `WORK/demos_n<N>` (the new demos;
+  seeds 700 on are in no starter dataset and in no held-out set);
+- one `finetune` per arm into `WORK/<arm>_n<N>`, `--steps` optimizer steps (the Finetune panel's
+  few-shot recipe: 1500 steps, about 8 minutes of a quiet core):
+  - `finetune`: `--policy starter` on the new demos only, at `--lr`;
+  - `replay`: `--policy starter` on the new demos plus the `--replay` datasets (e.g. the
+    starter's own training demos, `benchmarks/learning_starter.py`'s `WORK/data/pp_*`), at
+    `--lr`: the new demos teach, the old ones keep what the starter knew;
+  - `scratch`: `--policy small` (random weights, its recipe) on the new demos only;
+  - `starter`: no finetune, the shipped starter itself (the baseline);
+- `eval --inference stock` of each on `--held-out` layouts of TASK from `--held-out-seed`
+  (cached as `WORK/evals/<arm>_n<N>_s<seed>_n<n>.json`).
+
+Prints a table and writes `results/<name>.json`.
+
+    .venv/bin/python benchmarks/learning_fewshot.py --task "pick_place(red)" --demos 10 \
+        --arms starter replay scratch --replay benchmarks/out/starter/data/pp_{red,green,blue}
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # benchmarks.learning_starter
+
+from benchmarks.learning_starter import CLI, RESULTS, run  # noqa: E402
+
+ARMS = ("starter", "finetune", "replay", "scratch")
+
+
+def train(arm: str, n: int, demos: Path, args: argparse.Namespace, log: Path) -> tuple[str, float]:
+    """The arm's policy (a checkpoint dir, or `starter`) and its training wall time [s]."""
+    if arm == "starter":
+        return "starter", 0.0
+    out = args.work / f"{arm}_n{n}"
+    timing = args.work / f"{arm}_n{n}_train_s.json"
+    if not timing.is_file():
+        data = [demos, *(args.replay if arm == "replay" else [])]
+        base = ["--policy", "small"] if arm == "scratch" else ["--policy", "starter"]
+        lr = [] if arm == "scratch" else ["--lr", f"{args.lr:g}"]
+        t0 = time.monotonic()
+        run([*CLI, "finetune", *(a for d in data for a in ("--dataset", str(d))), *base, *lr,
+             "--steps", str(args.steps), "--save-freq", str(args.steps), "--out", str(out),
+             "--device", "cpu"], log)  # fmt: skip
+        timing.write_text(json.dumps({"train_s": time.monotonic() - t0}))
+    model = out / "checkpoints" / "last" / "pretrained_model"
+    return str(model), float(json.loads(timing.read_text())["train_s"])
+
+
+def evaluate(arm: str, n: int, policy: str, args: argparse.Namespace, log: Path) -> dict:
+    cache = args.work / "evals" / f"{arm}_n{n}_s{args.held_out_seed}_n{args.held_out}.json"
+    if not cache.is_file():
+        out = run([*CLI, "eval", "--policy", policy, "--task", args.task, "--episodes",
+                   str(args.held_out), "--seed", str(args.held_out_seed), "--inference",
+                   "stock", "--json"], log)  # fmt: skip
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        cache.write_text(out)
+    return json.loads(cache.read_text())
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--task", default="pick_place(red)", help="the demonstrated task spec")
+    ap.add_argument("--demos", type=int, nargs="+", default=[10], help="new demos (a curve)")
+    ap.add_argument("--demo-seed", type=int, default=700)
+    ap.add_argument("--arms", nargs="+", choices=ARMS, default=list(ARMS))
+    ap.add_argument("--replay", type=Path, nargs="*", default=[], help="datasets for `replay`")
+    ap.add_argument("--steps", type=int, default=1500)
+    ap.add_argument("--lr", type=float, default=1e-4, help="peak lr from the starter")
+    ap.add_argument("--held-out", type=int, default=20)
+    ap.add_argument("--held-out-seed", type=int, default=5000)
+    ap.add_argument("--work", type=Path, default=ROOT / "benchmarks" / "out" / "fewshot")
+    ap.add_argument("--name", default="learning_fewshot", help="results/<name>.json")
+    args = ap.parse_args()
+    if "replay" in args.arms and not args.replay:
+        ap.error("the replay arm needs --replay DIR [DIR ...]")
+    args.work.mkdir(parents=True, exist_ok=True)
+    log = args.work / "log.txt"
+    started = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    rows = []
+    for n in args.demos:
+        demos = args.work / f"demos_n{n}"
+        if not demos.exists():
+            run([*CLI, "demos", "--task", args.task, "--episodes", str(n), "--seed",
+                 str(args.demo_seed), "--out", str(demos), "--json"], log)  # fmt: skip
+        for arm in args.arms:
+            policy, train_s = train(arm, n if arm != "starter" else 0, demos, args, log)
+            r = evaluate(arm, n if arm != "starter" else 0, policy, args, log)
+            lifted = [e["lifted"] for e in r["per_episode"] if e["lifted"] is not None]
+            row = {"arm": arm, "demos": n, "train_minutes": train_s / 60,
+                   "success": r["successes"] / r["episodes"], "episodes": r["episodes"],
+                   "successes": r["successes"], "lifted": len(lifted)}  # fmt: skip
+            rows.append(row)
+            print(f"{arm:8s} n={n:3d}: {r['successes']}/{r['episodes']} "
+                  f"({train_s / 60:.1f} min)", flush=True)  # fmt: skip
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    out = {"started": started, "args": {k: str(v) for k, v in vars(args).items()}, "rows": rows}
+    (RESULTS / f"{args.name}.json").write_text(json.dumps(out, indent=2))
+    print(f"| arm | new demos | train min | {args.task} held-out success | cubes lifted |\n"
+          "|---|---|---|---|---|")  # fmt: skip
+    for r in rows:
+        print(f"| {r['arm']} | {r['demos']} | {r['train_minutes']:.1f} | "
+              f"{r['successes']}/{r['episodes']} | {r['lifted']} |")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
