@@ -34,7 +34,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # benchmarks.learning_starter, policy.train
 
-from benchmarks.learning_starter import CLI, COLOURS, RESULTS, run  # noqa: E402
+from benchmarks.learning_starter import CLI, COLOURS, RESULTS, plot, run  # noqa: E402
 from policy.train.data import check_datasets, merge_datasets  # noqa: E402
 
 BIN = Path(sys.executable).parent
@@ -125,8 +125,6 @@ def main() -> None:
     RESULTS.mkdir(parents=True, exist_ok=True)
     out = {"started": started, "args": {k: str(v) for k, v in vars(args).items()}, "rows": rows}
     (RESULTS / f"{args.name}.json").write_text(json.dumps(out, indent=2))
-    from benchmarks.learning_starter import plot
-
     plot(rows, RESULTS / f"{args.name}.png", f"ACT from scratch (lr {args.lr:g}), "
          f"{args.demos} demos x 3 colours, pick_place")  # fmt: skip
     print("| step | train min | held-out success | red | green | blue |\n|---|---|---|---|---|---|")

@@ -185,3 +185,17 @@ def test_cancel_keeps_checkpoints_and_a_second_finetune_is_refused(
     for ckpt in (kept[0], p.checkpoint):
         assert SmolVLABackend.load(ckpt).chunk_size == 50
     assert finetune_running(lock) is None and not (tmp_path / "other").exists()
+
+
+def test_finetune_gives_a_pretrain_base_its_recipe(tmp_path: Path) -> None:
+    """`finetune --policy OUT/pretrained_model` (or OUT) runs the steps the panel offers for
+    that base; another checkpoint gets the default recipe."""
+    from policy.train.recipe import DEFAULT, FEW_SHOT, PRETRAINED, recipe_for
+
+    (tmp_path / "pv" / "pretrained_model").mkdir(parents=True)
+    (tmp_path / "pv" / "pretrain.json").write_text("{}")
+    (tmp_path / "run" / "pretrained_model").mkdir(parents=True)
+    assert recipe_for(str(tmp_path / "pv" / "pretrained_model")) is PRETRAINED
+    assert recipe_for(str(tmp_path / "pv")) is PRETRAINED
+    assert recipe_for(str(tmp_path / "run" / "pretrained_model")) is DEFAULT
+    assert recipe_for("starter") is FEW_SHOT and recipe_for("tiny") is DEFAULT

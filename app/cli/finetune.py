@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from app.errors import CliError
-from policy.train.recipe import DEFAULT, FEW_SHOT, SMALL, recipe_for
+from policy.train.recipe import DEFAULT, FEW_SHOT, PRETRAINED, SMALL, recipe_for
 
 if TYPE_CHECKING:
     from tqdm import tqdm
@@ -48,7 +48,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         type=int,
         default=None,
         help=f"optimizer steps (default: the base's recipe, {DEFAULT.steps} for tiny, "
-        f"{SMALL.steps} for small, {FEW_SHOT.steps} for starter)",
+        f"{SMALL.steps} for small, {FEW_SHOT.steps} for starter, {PRETRAINED.steps} for a "
+        "pretrain output)",
     )
     p.add_argument("--batch-size", type=int, default=None, help=f"(default {DEFAULT.batch_size})")
     p.add_argument(

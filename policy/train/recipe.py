@@ -14,6 +14,7 @@ layouts yet (benchmarks/README.md, "Learning").
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Final
 
 
@@ -60,11 +61,32 @@ FEW_SHOT: Final = Recipe(steps=1500, step_s=0.33)
 RECIPES: Final = {"tiny": DEFAULT, "small": SMALL, "starter": FEW_SHOT}
 
 
+def is_pretrain_base(base: str) -> bool:
+    """Is `base` a `pretrained_model` dir written by `smolvla-playground pretrain` (its parent
+    holds `pretrain.json`), or that output dir itself?"""
+    path = Path(base)
+    return (path.parent / "pretrain.json").is_file() or (
+        (path / "pretrain.json").is_file() and (path / "pretrained_model").is_dir()
+    )
+
+
 def recipe_for(base: str) -> Recipe:
-    """The recipe of a from-scratch base (`tiny`, `small`) or of the shipped `starter`; a
-    checkpoint or Hub base keeps the settings it was trained with (so does the starter), and
-    gets the recipe's steps and batch size (`DEFAULT`'s for a checkpoint PATH or Hub id)."""
-    return RECIPES.get(base, DEFAULT)
+    """The recipe of a from-scratch base (`tiny`, `small`), of the shipped `starter` or of a
+    `pretrain` output (`PRETRAINED`); a checkpoint or Hub base keeps the settings it was
+    trained with (so do the starter and a `pretrain` base), and gets the recipe's steps and
+    batch size (`DEFAULT`'s for any other checkpoint PATH or Hub id)."""
+    if base in RECIPES:
+        return RECIPES[base]
+    return PRETRAINED if is_pretrain_base(base) else DEFAULT
 
 
-__all__ = ["DEFAULT", "FEW_SHOT", "PRETRAINED", "RECIPES", "SMALL", "Recipe", "recipe_for"]
+__all__ = [
+    "DEFAULT",
+    "FEW_SHOT",
+    "PRETRAINED",
+    "RECIPES",
+    "SMALL",
+    "Recipe",
+    "is_pretrain_base",
+    "recipe_for",
+]

@@ -42,7 +42,7 @@ from app.runtime.policy_runtime import PolicyRuntime
 from app.ui.text import md_escape
 from policy.net import hub_offline
 from policy.train.recipe import DEFAULT as RECIPE
-from policy.train.recipe import FEW_SHOT, PRETRAINED, Recipe
+from policy.train.recipe import Recipe, recipe_for
 
 if TYPE_CHECKING:
     from policy.train.job import FinetuneJob, FinetuneProgress
@@ -87,7 +87,6 @@ class FinetunePanel:
         self._ds_boxes: dict[str, viser.GuiCheckboxHandle] = {}
         self._ds_tasks: dict[str, tuple[str, ...]] = {}
         self._bases: dict[str, str] = {}
-        self._pretrained: set[str] = set()  # bases written by `pretrain`
         self._policies: dict[str, str] = {}
         self._busy = threading.Lock()  # one load / eval at a time
         self._loss_sent: tuple[int, int] = (-1, -1)  # (loss, success) points sent
@@ -187,7 +186,6 @@ class FinetunePanel:
         pre = {f"pretrained: {k}": str(v) for k, v in find_pretrained(self.data_dir).items()}
         hub = {HUB_BASE: HUB_BASE} if hub_online() else {}
         self._bases = {TINY: "tiny", STARTER: "starter", **pre, **runs, **hub}
-        self._pretrained = set(pre.values())
         self.base.options = tuple(self._bases)
         self._policies = policy_choices(self.data_dir)
         current = self.gate.read(self.policy)
@@ -247,12 +245,8 @@ class FinetunePanel:
         ).start()
 
     def _recipe(self) -> Recipe:
-        """The recipe of the chosen base: `FEW_SHOT` from the starter, `PRETRAINED` for a
-        `pretrain` base, else `RECIPE`."""
-        base = self._bases.get(str(self.gate.read(self.base)))
-        if base == "starter":
-            return FEW_SHOT
-        return PRETRAINED if base in self._pretrained else RECIPE
+        """The recipe of the chosen base (`policy.train.recipe.recipe_for`)."""
+        return recipe_for(self._bases.get(str(self.gate.read(self.base)), "tiny"))
 
     def _base_changed(self) -> None:
         """A new base brings its recipe's steps and batch size (and so the expected time)."""
