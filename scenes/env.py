@@ -91,6 +91,16 @@ class TabletopEnv:
         dof = self.model.joint(f"cube_{color}").dofadr[0]
         self.data.qvel[dof : dof + 6] = 0.0
 
+    def set_arm(self, q_rad: np.ndarray) -> None:
+        """Put the arm at joints `q_rad` (6,) [rad], at rest, its targets there too (held)."""
+        q = np.asarray(q_rad, dtype=np.float64)
+        if q.shape != (6,) or not np.all(np.isfinite(q)):
+            raise ValueError(f"arm joints must be 6 finite values [rad], got {q!r}")
+        self.data.qpos[self._qadr] = q
+        self.data.qvel[self._vadr] = 0.0
+        self.data.ctrl[self._act] = q
+        mujoco.mj_forward(self.model, self.data)
+
     # ---- stepping ------------------------------------------------------------------------
     def step(self, target: np.ndarray | None = None) -> None:
         """Advance one control tick. `target` (6,) SO-100 units, or None to hold the last one.

@@ -5,7 +5,9 @@ control tick records the sim state (`qpos`), the measured joints (`observation.s
 commanded targets (`action`), in SO-100 units. Only successful episodes are kept; their camera
 frames (`top`, `wrist`, 256x256) are rendered after the episode and encoded as video, with the
 instruction as each frame's task. `--randomize` draws scene options per episode
-(`scenes.randomize`).
+(`scenes.randomize`). `--start recovery` begins each episode with the arm where a failing
+policy ends up (above the bin or beside the cube, jaws shut on nothing:
+`policy.expert.recovery`), so the dataset shows how to recover; mix it with home-start demos.
 """
 
 from __future__ import annotations
@@ -14,13 +16,18 @@ import argparse
 import json
 import sys
 import time
+from functools import partial
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from tqdm import tqdm
 
 from app.errors import CliError, task_and_episodes
+
+if TYPE_CHECKING:
+    from scenes.env import TabletopEnv
+    from scenes.ik import ArmIK
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -35,6 +42,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, required=True, help="dataset directory to create")
     p.add_argument("--resume", action="store_true", help="append to an existing dataset")
     p.add_argument("--randomize", action="store_true", help="domain randomisation per episode")
+    p.add_argument(
+        "--start",
+        choices=("home", "recovery"),
+        default="home",
+        help="where the arm starts: home, or a recovery start (after a missed grasp)",
+    )
     p.add_argument("--max-attempts", type=int, default=None, help="default 2 x episodes")
     p.add_argument("--json", action="store_true", help="print a JSON summary as the last line")
     p.set_defaults(func=run)
@@ -55,6 +68,15 @@ def _check(args: argparse.Namespace) -> Any:
     return task
 
 
+def _recovery_start(
+    env: TabletopEnv, *, color: str, rng: np.random.Generator, ik: ArmIK, out: list[str]
+) -> None:
+    """`run_episode`'s `on_reset`: the arm to a recovery start, its kind appended to `out`."""
+    from policy.expert.recovery import place_arm_for_recovery
+
+    out.append(place_arm_for_recovery(env, color, rng, ik))
+
+
 def run(args: argparse.Namespace) -> int:
     task = _check(args)
     from app.runtime.rollout import TickLog, run_episode
@@ -67,6 +89,7 @@ def run(args: argparse.Namespace) -> int:
     writer = DatasetWriter(out.parent, out.name)
     attempts = args.max_attempts or 2 * args.episodes
     kept, tried, failed_seeds = 0, 0, []
+    start_kinds: list[str] = []  # the recovery start of each kept episode
     sim_s = render_s = encode_s = 0.0
     t0 = time.perf_counter()
     env = TabletopEnv()
@@ -80,8 +103,15 @@ def run(args: argparse.Namespace) -> int:
             expert = ScriptedExpert(env.model)
         record = TickLog()
         instruction = task.instructions()[seed % len(task.instructions())]
+        starts: list[str] = []
+        hook = None
+        if args.start == "recovery":  # its own random stream: the layout stays the seed's
+            rng = np.random.default_rng([seed, 7])
+            hook = partial(_recovery_start, color=task.colors[0], rng=rng, ik=expert.ik, out=starts)
         t_sim = time.perf_counter()
-        result = run_episode(env, task, expert, seed=seed, instruction=instruction, on_tick=record)
+        result = run_episode(
+            env, task, expert, seed=seed, instruction=instruction, on_tick=record, on_reset=hook
+        )
         sim_s += time.perf_counter() - t_sim
         if not result.success:
             failed_seeds.append(seed)
@@ -96,6 +126,7 @@ def run(args: argparse.Namespace) -> int:
         )
         render_s += timing.render_s
         encode_s += timing.encode_s
+        start_kinds.extend(starts)
         kept += 1
         bar.update(1)
         bar.set_postfix(kept=kept, failed=len(failed_seeds))
@@ -109,6 +140,8 @@ def run(args: argparse.Namespace) -> int:
         "failed_seeds": failed_seeds,
         "dataset_episodes": writer.num_episodes,
         "randomize": args.randomize,
+        "start": args.start,
+        "recovery_starts": {k: start_kinds.count(k) for k in sorted(set(start_kinds))},
         "wall_s": round(wall, 2),
         "sim_wall_s": round(sim_s, 2),
         "render_s": round(render_s, 2),

@@ -86,16 +86,21 @@ def run_episode(
     threshold: float = 0.7,
     aggregate: str = "weighted_average",
     on_tick: OnTick | None = None,
+    on_reset: Callable[[TabletopEnv], None] | None = None,
 ) -> EpisodeResult:
     """Reset `env` and `task` from `seed`, run `policy` on `instruction` (default: the task's)
     until success or `task.time_limit_s`, with `latency_s` [s] of step-locked compute latency.
 
     `on_tick` (e.g. a recorder) is called every tick with the observation of that tick
     (built every tick only when `on_tick` is given; otherwise only when a chunk is requested).
+    `on_reset` may change the scene after the reset, before the first tick (e.g. a recovery
+    start, `policy.expert.recovery`).
     """
     config = AsyncConfig(threshold=threshold, aggregate=aggregate)
     env.reset(seed)
     task.initialize_episode(env, np.random.default_rng(seed))
+    if on_reset is not None:
+        on_reset(env)
     policy.reset()
     text = instruction if instruction is not None else task.default_instruction
     cameras = SnapshotCameras(env.model, policy.cameras)  # renders only if cameras are named
