@@ -13,6 +13,7 @@ Every step is the CLI a user runs, in a subprocess, skipped when its output exis
     `--lr`: the new demos teach, the old ones keep what the starter knew;
   - `scratch`: `--policy small` (random weights, its recipe) on the new demos only;
   - `starter`: no finetune, the shipped starter itself (the baseline);
+  (`--starter CKPT` puts another checkpoint in the starter's place in all three);
 - `eval --inference stock` of each on `--held-out` layouts of TASK from `--held-out-seed`
   (cached as `WORK/evals/<arm>_n<N>_s<seed>_n<n>.json`).
 
@@ -41,12 +42,12 @@ ARMS = ("starter", "finetune", "replay", "scratch")
 def train(arm: str, n: int, demos: Path, args: argparse.Namespace, log: Path) -> tuple[str, float]:
     """The arm's policy (a checkpoint dir, or `starter`) and its training wall time [s]."""
     if arm == "starter":
-        return "starter", 0.0
+        return args.starter, 0.0
     out = args.work / f"{arm}_n{n}"
     timing = args.work / f"{arm}_n{n}_train_s.json"
     if not timing.is_file():
         data = [demos, *(args.replay if arm == "replay" else [])]
-        base = ["--policy", "small"] if arm == "scratch" else ["--policy", "starter"]
+        base = ["--policy", "small" if arm == "scratch" else args.starter]
         lr = [] if arm == "scratch" else ["--lr", f"{args.lr:g}"]
         t0 = time.monotonic()
         run([*CLI, "finetune", *(a for d in data for a in ("--dataset", str(d))), *base, *lr,
@@ -74,6 +75,9 @@ def main() -> None:
     ap.add_argument("--demos", type=int, nargs="+", default=[10], help="new demos (a curve)")
     ap.add_argument("--demo-seed", type=int, default=700)
     ap.add_argument("--arms", nargs="+", choices=ARMS, default=list(ARMS))
+    ap.add_argument(
+        "--starter", default="starter", help="the base of `finetune`/`replay` (a checkpoint)"
+    )
     ap.add_argument("--replay", type=Path, nargs="*", default=[], help="datasets for `replay`")
     ap.add_argument("--steps", type=int, default=1500)
     ap.add_argument("--lr", type=float, default=1e-4, help="peak lr from the starter")

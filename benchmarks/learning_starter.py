@@ -4,9 +4,12 @@ held-out layouts against CPU training time, per colour, and which cube it lifted
 Every step is the CLI a user runs, in a subprocess, and is skipped when its output exists in
 `--work` (so a run can be resumed, or evaluated while it trains):
 - `demos --task pick_place(<colour>) --episodes N` into `WORK/data/pp_<colour>` (seeds 0, 100,
-  300 for red, green, blue: disjoint layouts);
+  300 for red, green, blue: disjoint layouts); with `--recovery M`, also M demos per colour
+  from recovery starts (`demos --start recovery`, seeds 2000, 2100, 2300) into
+  `WORK/data/rec_<colour>`;
 - `finetune --policy <base>` on the three datasets into `WORK/run`, a checkpoint every
-  `--save-every` steps (the base's recipe, `policy/train/recipe.py`, unless `--steps` is given);
+  `--save-every` steps (the base's recipe, `policy/train/recipe.py`, unless `--steps` / `--lr`
+  are given);
 - `eval --inference stock` of every checkpoint on `--held-out` layouts per colour from seed
   5000 (never trained on), each result cached as `WORK/evals/<step>_<colour>_s<seed>_n<n>.json`.
 
@@ -17,6 +20,10 @@ minutes; minutes are the run's wall time on this shared 2-core VM, pro rata per 
     .venv/bin/smolvla-playground pretrain --out pv   # then, on its vision-pretrained base:
     .venv/bin/python benchmarks/learning_starter.py --base pv/pretrained_model --steps 6000 \
         --work benchmarks/out/pretrained --name learning_pretrained --label "pretrained vision"
+    # the starter's second stage: its demos plus recovery starts, from the first stage's end
+    FIRST=benchmarks/out/pretrained/run/checkpoints/006000/pretrained_model
+    .venv/bin/python benchmarks/learning_starter.py --base $FIRST --recovery 20 --steps 4000 \
+        --lr 5e-4 --work benchmarks/out/recovery --name learning_recovery
 """
 
 from __future__ import annotations
@@ -32,6 +39,7 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 CLI = [sys.executable, "-m", "app.cli.main"]
 COLOURS = {"red": 0, "green": 100, "blue": 300}  # first demo seed per colour
+RECOVERY_SEED = 2000  # + the colour's: first seed of its recovery-start demos
 
 
 def run(cmd: list[str], log: Path) -> str:
@@ -61,19 +69,26 @@ def evaluate(model: Path, colour: str, seed: int, n: int, cache: Path, log: Path
 
 def train(args: argparse.Namespace, work: Path, log: Path) -> float:
     """Demos and the finetune (each skipped if done); the run's wall time [s] from its log."""
+    datasets: list[Path] = []
     for colour, seed in COLOURS.items():
-        data = work / "data" / f"pp_{colour}"
-        if not data.exists():
-            run([*CLI, "demos", "--task", f"pick_place({colour})", "--episodes",
-                 str(args.demos), "--seed", str(seed), "--out", str(data), "--json"],
-                log)  # fmt: skip
+        kinds = (("pp", args.demos, seed, "home"),
+                 ("rec", args.recovery, RECOVERY_SEED + seed, "recovery"))  # fmt: skip
+        for prefix, n, first, start in kinds:
+            data = work / "data" / f"{prefix}_{colour}"
+            if n and not data.exists():
+                run([*CLI, "demos", "--task", f"pick_place({colour})", "--episodes", str(n),
+                     "--seed", str(first), "--start", start, "--out", str(data), "--json"],
+                    log)  # fmt: skip
+            if n:
+                datasets.append(data)
     out = work / "run"
     timing = work / "train_s.json"
     if not out.exists():
         t0 = time.monotonic()
         steps = ["--steps", str(args.steps)] if args.steps else []
-        datasets = [a for c in COLOURS for a in ("--dataset", str(work / "data" / f"pp_{c}"))]
-        run([*CLI, "finetune", *datasets, "--policy", args.base, *steps, "--save-freq",
+        steps += ["--lr", f"{args.lr:g}"] if args.lr else []
+        data_args = [a for d in datasets for a in ("--dataset", str(d))]
+        run([*CLI, "finetune", *data_args, "--policy", args.base, *steps, "--save-freq",
              str(args.save_every), "--out", str(out), "--device", "cpu"], log)  # fmt: skip
         timing.write_text(json.dumps({"train_s": time.monotonic() - t0}))
     return float(json.loads(timing.read_text())["train_s"])
@@ -130,8 +145,10 @@ def plot(rows: list[dict], path: Path, title: str) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--demos", type=int, default=30, help="demonstrations per colour")
+    ap.add_argument("--recovery", type=int, default=0, help="recovery-start demos per colour")
     ap.add_argument("--base", default="small")
     ap.add_argument("--steps", type=int, default=0, help="0: the base's recipe")
+    ap.add_argument("--lr", type=float, default=0.0, help="peak lr; 0: the base's recipe")
     ap.add_argument("--save-every", type=int, default=1000)
     ap.add_argument(
         "--checkpoints", type=int, nargs="*", default=[], help="steps to evaluate (default: all)"
@@ -149,9 +166,8 @@ def main() -> None:
     RESULTS.mkdir(parents=True, exist_ok=True)
     out = {"started": started, "args": {k: str(v) for k, v in vars(args).items()}, "rows": rows}
     (RESULTS / f"{args.name}.json").write_text(json.dumps(out, indent=2))
-    title = (
-        f"{args.label or args.base + ' from scratch'}, {args.demos} demos x 3 colours, pick_place"
-    )
+    demos = f"{args.demos}" + (f" + {args.recovery} recovery" if args.recovery else "")
+    title = f"{args.label or args.base + ' from scratch'}, {demos} demos x 3 colours, pick_place"
     plot(rows, RESULTS / f"{args.name}.png", title)
     print("| step | train min | held-out success | red | green | blue | lifted: instructed / "
           "other / none |\n|---|---|---|---|---|---|---|")  # fmt: skip
