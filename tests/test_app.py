@@ -157,3 +157,20 @@ def test_a_failing_push_does_not_stop_the_stream(playground: Playground) -> None
     while streamer.pushes < n + 10 and time.time() < end:
         time.sleep(0.05)
     assert failed and streamer.pushes >= n + 10  # it went on after the failure
+
+
+def test_a_refusal_stays_visible_when_the_run_before_it_ends(playground: Playground) -> None:
+    """An instruction refused while another runs is still shown after that run reports Done."""
+    app = playground
+    app.panel.text.value = "put the red cube in the bin"
+    app.panel._submit(None)  # what Enter / Run does, as the local user
+    app.panel.text.value = "dance for me"
+    app.panel._submit(None)
+    assert "**Not run:**" in app.panel.message.content
+    _wait(lambda: app.runtime.status().state == "done", 60, "the scripted run to finish")
+    app.panel.refresh()
+    shown = app.panel.message.content
+    assert "**Done:** put the red cube in the bin" in shown and "**Not run:**" in shown
+    app.panel.text.value = "put the blue cube in the bin"
+    app.panel._submit(None)  # a new run clears the old refusal
+    assert "Not run" not in app.panel.message.content

@@ -96,6 +96,9 @@ class PolicyPanel:
         self._plot: deque[tuple[float, float, float]] = deque(maxlen=PLOT_WINDOW)
         self._executed: deque[np.ndarray] = deque(maxlen=EXECUTED_WINDOW)
         self._last_error: str | None = None
+        # The message is two lines: the run's state, and the last refused instruction (if any
+        # since that run started). Separate, so the previous run's "Done" never hides a refusal.
+        self._run_line, self._refusal_line = "", ""
         self._build()
         self._loop = RefreshLoop("policy-panel", rate_hz, self.refresh)
 
@@ -243,11 +246,20 @@ class PolicyPanel:
             self.gate.tell(client_id, str(e))
             return
         except (InstructionRefused, ValueError) as e:
-            self.message.content = f"**Not run:** {md_escape(e)}"
+            self._show(refusal=f"**Not run:** {md_escape(e)}")
             self._notify("warning", str(e))
             return
-        self.message.content = f"**Running:** {md_escape(text)}"
+        self._show(run=f"**Running:** {md_escape(text)}", refusal="")
         self._on_run()
+
+    def _show(self, run: str | None = None, refusal: str | None = None) -> None:
+        """Set the message's run line and/or refusal line (markdown, already escaped)."""
+        if run is not None:
+            self._run_line = run
+        if refusal is not None:
+            self._refusal_line = refusal
+        lines = [line for line in (self._run_line, self._refusal_line) if line]
+        self.message.content = "  \n".join(lines)
 
     # ---- refresh ---------------------------------------------------------------------------------
     def start(self) -> None:
@@ -272,10 +284,10 @@ class PolicyPanel:
             )
             if st.state == "error" and st.error != self._last_error:
                 line = md_escape(st.error_line)
-                self.message.content = f"**Policy error, the arm holds:** {line}"
+                self._show(run=f"**Policy error, the arm holds:** {line}")
                 self._notify("error", f"policy error, the arm holds: {st.error_line}")
             elif st.state == "done" and self._last_error != "done":
-                self.message.content = f"**Done:** {md_escape(st.instruction)}"
+                self._show(run=f"**Done:** {md_escape(st.instruction)}")
             self._last_error = st.error if st.state == "error" else st.state
             t = time.perf_counter() - self._t0
             lat_ms = 1e3 * st.latency_mean_s if not np.isnan(st.latency_mean_s) else 0.0
