@@ -77,6 +77,8 @@ def test_demos_dataset_loads_in_lerobot_and_resume_appends(tmp_path: Path, capsy
         (["--task", "pick_plac", "--episodes", "1"], "did you mean"),
         (["--task", "sort", "--episodes", "0"], "positive"),
         (["--task", "sort", "--episodes", "-3"], "positive"),
+        (["--task", "sort", "--episodes", "1", "--speed", "0"], "--speed"),
+        (["--task", "sort", "--episodes", "1", "--speed", "nan"], "--speed"),
     ],
 )
 def test_demos_bad_input(tmp_path: Path, capsys, argv: list[str], message: str) -> None:

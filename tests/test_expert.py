@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from policy.expert.instructions import InstructionError
-from policy.expert.scripted import ScriptedExpert
+from policy.expert.scripted import ExpertConfig, ScriptedExpert
 from policy.types import ActionChunk, Observation
 from scenes.env import TabletopEnv
 from scenes.ik import ArmIK, fingers_down_quat
@@ -107,6 +107,24 @@ CASES = [
 @pytest.mark.parametrize(("name", "args", "seed"), CASES)
 def test_expert_succeeds(env: TabletopEnv, expert: ScriptedExpert, name, args, seed) -> None:
     assert run_episode(env, expert, make_task(name, *args), seed)
+
+
+@pytest.mark.parametrize(("name", "args"), [("pick_place", ("green",)), ("stack", ("blue", "red"))])
+def test_a_slower_expert_still_succeeds_and_takes_longer(env: TabletopEnv, name, args) -> None:
+    """`demos --speed 0.5`: the same task done, in about twice the sim time."""
+    times = {}
+    for factor in (1.0, 0.5):
+        expert = ScriptedExpert(env.model, ExpertConfig().at_speed(factor))
+        env.reset(3)
+        assert run_episode(env, expert, make_task(name, *args), 3), factor
+        times[factor] = env.time
+    assert 1.6 < times[0.5] / times[1.0] < 2.4, times
+
+
+def test_a_speed_out_of_range_is_refused() -> None:
+    for bad in (0.0, -1.0, 5.0, float("nan")):
+        with pytest.raises(ValueError, match="speed factor"):
+            ExpertConfig().at_speed(bad)
 
 
 def test_expert_recovers_when_the_cube_is_moved(env: TabletopEnv, expert: ScriptedExpert) -> None:

@@ -8,6 +8,8 @@ instruction as each frame's task. `--randomize` draws scene options per episode
 (`scenes.randomize`). `--start recovery` begins each episode with the arm where a failing
 policy ends up (above the bin or beside the cube, jaws shut on nothing:
 `policy.expert.recovery`), so the dataset shows how to recover; mix it with home-start demos.
+`--speed 0.5` has the expert move at half its speed (`ExpertConfig.at_speed`): longer episodes,
+more observations per move.
 """
 
 from __future__ import annotations
@@ -48,6 +50,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         default="home",
         help="where the arm starts: home, or a recovery start (after a missed grasp)",
     )
+    p.add_argument(
+        "--speed",
+        type=float,
+        default=1.0,
+        help="the expert's speed, a factor of its own (0.5: half as fast; default 1)",
+    )
     p.add_argument("--max-attempts", type=int, default=None, help="default 2 x episodes")
     p.add_argument("--json", action="store_true", help="print a JSON summary as the last line")
     p.set_defaults(func=run)
@@ -57,6 +65,8 @@ def _check(args: argparse.Namespace) -> Any:
     from policy.data.writer import DatasetNameError, validate_name
 
     task = task_and_episodes(args.task, args.episodes)
+    if not (0.1 <= args.speed <= 2.0):  # NaN fails too
+        raise CliError(f"--speed must be a factor in [0.1, 2], got {args.speed}")
     try:
         validate_name(args.out.name)
     except DatasetNameError as e:
@@ -81,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
     task = _check(args)
     from app.runtime.rollout import TickLog, run_episode
     from policy.data.writer import DatasetWriter
-    from policy.expert.scripted import ScriptedExpert
+    from policy.expert.scripted import ExpertConfig, ScriptedExpert
     from scenes.env import TabletopEnv
     from scenes.randomize import random_options
 
@@ -92,15 +102,16 @@ def run(args: argparse.Namespace) -> int:
     start_kinds: list[str] = []  # the recovery start of each kept episode
     sim_s = render_s = encode_s = 0.0
     t0 = time.perf_counter()
+    config = ExpertConfig().at_speed(args.speed)
     env = TabletopEnv()
-    expert = ScriptedExpert(env.model)
+    expert = ScriptedExpert(env.model, config)
     bar = tqdm(total=args.episodes, desc=f"demos {task.spec}", unit="ep", file=sys.stderr)
     while kept < args.episodes and tried < attempts:
         seed = args.seed + tried
         tried += 1
         if args.randomize:
             env = TabletopEnv(random_options(np.random.default_rng(10_000 + seed)))
-            expert = ScriptedExpert(env.model)
+            expert = ScriptedExpert(env.model, config)
         record = TickLog()
         instruction = task.instructions()[seed % len(task.instructions())]
         starts: list[str] = []
@@ -141,6 +152,7 @@ def run(args: argparse.Namespace) -> int:
         "dataset_episodes": writer.num_episodes,
         "randomize": args.randomize,
         "start": args.start,
+        "speed": args.speed,
         "recovery_starts": {k: start_kinds.count(k) for k in sorted(set(start_kinds))},
         "wall_s": round(wall, 2),
         "sim_wall_s": round(sim_s, 2),

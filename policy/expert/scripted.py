@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import mujoco
 import numpy as np
@@ -90,6 +90,27 @@ class ExpertConfig:
             raise ValueError(f"bad expert config {self}")
         if min(self.close_hold_ticks, self.open_hold_ticks) < 0:
             raise ValueError(f"hold ticks must be >= 0, got {self}")
+
+    def at_speed(self, factor: float) -> ExpertConfig:
+        """The same motions `factor` times as fast (0.5: half speed, episodes about twice as
+        long): joint and jaw speeds scaled by `factor`, the deceleration time and the holds
+        [ticks] by 1 / `factor`, so each move keeps its shape."""
+        if not 0.1 <= factor <= 2.0:
+            raise ValueError(f"expert speed factor must be in [0.1, 2], got {factor}")
+        t = self.timing
+        timing = replace(
+            t,
+            arm_speed=t.arm_speed * factor,
+            jaw_speed=t.jaw_speed * factor,
+            stop_time=t.stop_time / factor,
+        )
+        return replace(
+            self,
+            timing=timing,
+            close_hold_ticks=round(self.close_hold_ticks / factor),
+            open_hold_ticks=round(self.open_hold_ticks / factor),
+            settle_ticks=round(self.settle_ticks / factor),
+        )
 
 
 def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:

@@ -4,8 +4,9 @@ Trained offline on this kind of CPU by `benchmarks/learning_starter.py` (scripte
 of `pick_place` in every colour, a vision encoder pretrained on labelled sim renders by
 `smolvla-playground pretrain`, then `lerobot-train`, a second stage adding demos that start
 where a failing policy ends up, `demos --start recovery`); what it scores is in
-`MODEL_DIR/card.json` and benchmarks/README.md. The shipped config names the SmolVLM directory of the machine that
-trained it, so `starter_checkpoint()` makes a copy that names this machine's (built offline).
+`MODEL_DIR/card.json` and benchmarks/README.md. The shipped config names the SmolVLM
+directory of the machine that trained it, so `starter_checkpoint()` makes a copy that names
+this machine's (built offline).
 """
 
 from __future__ import annotations
