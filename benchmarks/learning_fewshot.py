@@ -17,7 +17,7 @@ Every step is the CLI a user runs, in a subprocess, skipped when its output exis
 - `eval --inference stock` of each on `--held-out` layouts of TASK from `--held-out-seed`
   (cached as `WORK/evals/<arm>_n<N>_s<seed>_n<n>.json`).
 
-Prints a table and writes `results/<name>.json`.
+Prints a table and writes `results/<name>.json` and `<name>.png` (success against new demos).
 
     .venv/bin/python benchmarks/learning_fewshot.py --task "pick_place(red)" --demos 10 \
         --arms starter replay scratch --replay benchmarks/out/starter/data/pp_{red,green,blue}
@@ -69,6 +69,29 @@ def evaluate(arm: str, n: int, policy: str, args: argparse.Namespace, log: Path)
     return json.loads(cache.read_text())
 
 
+def plot(rows: list[dict], path: Path, title: str) -> None:
+    """Held-out success [%] against the number of new demos, one line per arm."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    for arm in ARMS:
+        pts = sorted((r["demos"], 100 * r["success"]) for r in rows if r["arm"] == arm)
+        if pts:
+            ax.plot(*zip(*pts, strict=True), marker="o", label=arm)
+    ax.set_xlabel("new demos")
+    ax.set_ylabel("held-out success [%]")
+    ax.set_ylim(0, 100)
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--task", default="pick_place(red)", help="the demonstrated task spec")
@@ -84,7 +107,7 @@ def main() -> None:
     ap.add_argument("--held-out", type=int, default=20)
     ap.add_argument("--held-out-seed", type=int, default=5000)
     ap.add_argument("--work", type=Path, default=ROOT / "benchmarks" / "out" / "fewshot")
-    ap.add_argument("--name", default="learning_fewshot", help="results/<name>.json")
+    ap.add_argument("--name", default="learning_fewshot", help="results/<name>.json and .png")
     args = ap.parse_args()
     if "replay" in args.arms and not args.replay:
         ap.error("the replay arm needs --replay DIR [DIR ...]")
@@ -110,6 +133,8 @@ def main() -> None:
     RESULTS.mkdir(parents=True, exist_ok=True)
     out = {"started": started, "args": {k: str(v) for k, v in vars(args).items()}, "rows": rows}
     (RESULTS / f"{args.name}.json").write_text(json.dumps(out, indent=2))
+    title = f"{args.task}: {args.steps} steps a run, {args.held_out} held-out layouts"
+    plot(rows, RESULTS / f"{args.name}.png", title)
     print(f"| arm | new demos | train min | {args.task} held-out success | cubes lifted |\n"
           "|---|---|---|---|---|")  # fmt: skip
     for r in rows:
