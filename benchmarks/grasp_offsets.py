@@ -44,15 +44,17 @@ def trace_episode(env, task, policy, colour: str, seed: int) -> dict:
     centre [mm])."""
     from app.runtime.rollout import run_episode
     from policy.expert.grasp import GRASP_APPROACH_IN_TCP, quat_yaw
+    from scenes.tabletop import TCP_SITE
     from scenes.tasks import cube_poses
 
+    tcp_site = env.model.site(TCP_SITE).id
     rows: list[list[float]] = []
     step = env.step
 
     def traced(action):  # the env's own step, then what it did
         step(action)
         tcp, cube = env.tcp_pos(), env.cube_pos(colour)
-        R = env.data.site_xmat[env._tcp].reshape(3, 3)
+        R = env.data.site_xmat[tcp_site].reshape(3, 3)
         rel = R.T @ (cube - tcp) - GRASP_APPROACH_IN_TCP  # (3,) [m] in the TCP frame
         jaw_yaw = np.arctan2(R[1, 0], R[0, 0])  # [rad] of the closing axis, about world z
         face = (jaw_yaw - quat_yaw(cube_poses(env)[colour][3:]) + np.pi / 4) % (np.pi / 2)

@@ -65,8 +65,12 @@ def _check(args: argparse.Namespace) -> Any:
     from policy.data.writer import DatasetNameError, validate_name
 
     task = task_and_episodes(args.task, args.episodes)
-    if not (0.1 <= args.speed <= 2.0):  # NaN fails too
-        raise CliError(f"--speed must be a factor in [0.1, 2], got {args.speed}")
+    from policy.expert.scripted import ExpertConfig
+
+    try:  # the range lives in `at_speed`; NaN fails there too
+        args.expert_config = ExpertConfig().at_speed(args.speed)
+    except ValueError as e:
+        raise CliError(f"--speed: {e}") from None
     try:
         validate_name(args.out.name)
     except DatasetNameError as e:
@@ -91,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
     task = _check(args)
     from app.runtime.rollout import TickLog, run_episode
     from policy.data.writer import DatasetWriter
-    from policy.expert.scripted import ExpertConfig, ScriptedExpert
+    from policy.expert.scripted import ScriptedExpert
     from scenes.env import TabletopEnv
     from scenes.randomize import random_options
 
@@ -102,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
     start_kinds: list[str] = []  # the recovery start of each kept episode
     sim_s = render_s = encode_s = 0.0
     t0 = time.perf_counter()
-    config = ExpertConfig().at_speed(args.speed)
+    config = args.expert_config
     env = TabletopEnv()
     expert = ScriptedExpert(env.model, config)
     bar = tqdm(total=args.episodes, desc=f"demos {task.spec}", unit="ep", file=sys.stderr)
