@@ -1,9 +1,9 @@
 """Where a world point appears in a camera image: the pinhole projection of a MuJoCo camera.
 
-Used to label rendered frames (e.g. where each cube is in the top and wrist views) for
-training a vision encoder. Positions are metres in the world frame; pixel coordinates are
-(u, v) = (column, row) [px] with (0, 0) the top-left corner of the image `CameraRenderer`
-returns, (width, height) its bottom-right.
+Used to label rendered frames for training a vision encoder: where each cube is in the top and
+wrist views, and at what angle a world direction (a cube's edge) appears there. Positions are
+metres in the world frame; pixel coordinates are (u, v) = (column, row) [px] with (0, 0) the
+top-left corner of the image `CameraRenderer` returns, (width, height) its bottom-right.
 """
 
 from __future__ import annotations
@@ -37,4 +37,29 @@ def project(
     return uv, inside
 
 
-__all__ = ["project"]
+def image_angle(
+    model: mujoco.MjModel,
+    data: mujoco.MjData,
+    camera: str,
+    points: np.ndarray,
+    directions: np.ndarray,
+    width: int,
+    height: int,
+    step: float = 0.01,
+) -> np.ndarray:
+    """The angle (N,) [rad] in the image of `camera` at which world `directions` (N, 3) through
+    `points` (N, 3) [m] appear: atan2(dv, du) of the projected segment from each point to
+    `step` [m] along its direction (u right, v down, so angles grow clockwise on screen). A
+    cube's edge at 30 deg reads 30 deg in a camera looking straight down with x to the right.
+    NaN where the segment is shorter than 0.5 px (the direction points along the view ray)."""
+    pts = np.asarray(points, np.float64).reshape(-1, 3)
+    d = np.asarray(directions, np.float64).reshape(-1, 3)
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    a, _ = project(model, data, camera, pts, width, height)
+    b, _ = project(model, data, camera, pts + step * d, width, height)
+    du, dv = (b - a).T
+    angle = np.arctan2(dv, du)
+    return np.where(np.hypot(du, dv) >= 0.5, angle, np.nan)
+
+
+__all__ = ["image_angle", "project"]

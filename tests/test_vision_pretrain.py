@@ -1,5 +1,6 @@
 """Vision pretraining: cube centres projected into the cameras land on the cubes' pixels, the
-labels name the token SmolVLA sees them in, and `pretrain` writes a `small` SmolVLA base
+angle labels are the angle of the cube's outline in the image, the labels name the token
+SmolVLA sees them in, and `pretrain` writes a `small` SmolVLA base
 that carries the pretrained encoder (frozen), loads offline and predicts actions."""
 
 from __future__ import annotations
@@ -7,13 +8,19 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 from safetensors.torch import load_file
 
 from app.cli.main import main
-from policy.train.pretrain.vision import CubeViews, targets
-from scenes.camera import project
+from policy.train.pretrain.vision import (
+    CubeViews,
+    angle_targets,
+    quarter_turn_error,
+    targets,
+)
+from scenes.camera import image_angle, project
 from scenes.env import TabletopEnv
 from scenes.render import CameraRenderer
 from scenes.tabletop import CAMERAS, CUBE_COLORS
@@ -39,6 +46,52 @@ def test_a_projected_cube_centre_is_that_cubes_colour_in_both_cameras() -> None:
         assert not project(renderer.model, renderer.data, "top", behind, 256, 256)[1][0]
     finally:
         renderer.close()
+
+
+def _outline_angle(image: np.ndarray, u: float, v: float) -> float:
+    """The angle [deg, mod 90] of the minimum-area rectangle around the red blob at (u, v)."""
+    rgb = image.astype(int)
+    red = (rgb[..., 0] - np.maximum(rgb[..., 1], rgb[..., 2]) > 60).astype(np.uint8)
+    _, blobs = cv2.connectedComponents(red)
+    blob = (blobs == blobs[round(v), round(u)]).astype(np.uint8)
+    contours, _ = cv2.findContours(blob, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    return cv2.minAreaRect(max(contours, key=cv2.contourArea))[2] % 90
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.3, -0.6, 0.7])
+def test_the_angle_label_is_the_angle_of_the_cube_outline_in_both_cameras(yaw: float) -> None:
+    env = TabletopEnv()
+    env.reset(0, cube_xy={c: np.array(xy) for c, xy in CLEAR.items()})
+    red = np.array([*CLEAR["red"], env.options.cube_half])
+    env.set_cube_pose("red", red, yaw)
+    renderer = CameraRenderer(env.model)
+    try:
+        frames = renderer.render(env.data.qpos.copy(), CAMERAS)
+        body = env.model.body("cube_red").id
+        centre = renderer.data.xpos[[body]]
+        edge = renderer.data.xmat[body].reshape(3, 3)[None, :, 0]
+        for cam in CAMERAS:
+            label = image_angle(renderer.model, renderer.data, cam, centre, edge, 256, 256)[0]
+            uv, _ = project(renderer.model, renderer.data, cam, centre, 256, 256)
+            seen = np.deg2rad(_outline_angle(frames[cam], *uv[0]))
+            off = np.rad2deg(quarter_turn_error(np.array(label), np.array(seen)))
+            # the wrist camera looks at the cube obliquely: its side faces widen the outline
+            assert off < (3.0 if cam == "top" else 8.0), f"{cam}: label off the outline {off}"
+    finally:
+        renderer.close()
+
+
+def test_angle_targets_are_quarter_turn_symmetric_and_masked() -> None:
+    images = np.zeros((1, 256, 256, 3), np.uint8)
+    uv = np.zeros((1, 3, 2), np.float32)
+    visible = np.array([[True, True, False]])
+    angle = np.array([[0.2, 0.2 + np.pi / 2, 0.2]], np.float32)
+    target, known = angle_targets(CubeViews(images, uv, visible, angle))
+    assert np.allclose(target[0, 0].numpy(), target[0, 1].numpy(), atol=1e-5)  # a quarter turn
+    assert known[0].tolist() == [True, True, False]  # out of view: no label
+    no_angles = angle_targets(CubeViews(images, uv, visible))[1]
+    assert not no_angles.any()
+    assert np.isclose(quarter_turn_error(np.array(0.05), np.array(np.pi / 2 - 0.05)), 0.1)
 
 
 def test_labels_name_the_token_cell_or_none() -> None:
@@ -75,6 +128,9 @@ def test_pretrain_writes_a_base_with_its_encoder_frozen_and_its_language_grounde
     summary = json.loads((pretrained / "pretrain.json").read_text())
     assert summary["views"] > 300 and summary["held_out_views"] > 20
     assert 0.0 <= summary["cell_accuracy"] <= 1.0
+    assert 0.0 <= summary["median_angle_error_deg"] <= 45.0  # the renders carry angles
+    with np.load(pretrained / "views.npz") as views:
+        assert "angle" in views.files and np.isfinite(views["angle"]).mean() > 0.9
     base = pretrained / "pretrained_model"
     config = json.loads((base / "config.json").read_text())
     assert config["freeze_vision_encoder"] is True and config["train_expert_only"] is True

@@ -3,9 +3,11 @@ are and which one an instruction names (`policy.train.pretrain`), for `finetune 
 
 1. Renders: the scripted expert runs domain-randomised episodes of `pick_place` (each colour)
    and `stack`; every `--stride`-th tick both cameras are rendered (256 px) and every cube's
-   centre is projected into them (`scenes.camera`). Kept in `OUT/views.npz` (reused on a rerun).
+   centre and the angle of its edges are projected into them (`scenes.camera`). Kept in
+   `OUT/views.npz` (reused on a rerun).
 2. Vision: SmolVLM's vision encoder and connector learn which of the 64 visual tokens holds
-   each cube; the last 10% of the episodes are held out and scored.
+   each cube, and at what angle the cube sits in the image; the last 10% of the episodes are
+   held out and scored.
 3. Language (`--ground-steps`, `policy.train.pretrain.grounding`): in a `small` SmolVLA
    carrying that encoder (frozen), the VLM layers learn to say, from a random task
    instruction's tokens, where the cube it names is in both cameras; scored on the same
@@ -57,13 +59,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def episode_views(seed: int, stride: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(images uint8 (2K, 256, 256, 3), uv (2K, 3, 2) [px], visible (2K, 3)) of one randomised
-    expert episode: K sampled ticks, top then wrist for each."""
+def episode_views(seed: int, stride: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(images uint8 (2K, 256, 256, 3), uv (2K, 3, 2) [px], visible (2K, 3), angle (2K, 3)
+    [rad] of each cube's x edge in the image) of one randomised expert episode: K sampled
+    ticks, top then wrist for each."""
     import app  # noqa: F401  (selects MUJOCO_GL=egl before mujoco loads)
     from app.runtime.rollout import TickLog, run_episode
     from policy.expert.scripted import ScriptedExpert
-    from scenes.camera import project
+    from scenes.camera import image_angle, project
     from scenes.env import TabletopEnv
     from scenes.randomize import random_options
     from scenes.render import CameraRenderer
@@ -76,19 +79,24 @@ def episode_views(seed: int, stride: int) -> tuple[np.ndarray, np.ndarray, np.nd
     run_episode(env, task, ScriptedExpert(env.model), seed=seed, on_tick=log)
     renderer = CameraRenderer(env.model)
     bodies = [env.model.body(f"cube_{c}").id for c in CUBE_COLORS]
-    images, uvs, seen = [], [], []
+    images, uvs, seen, angles = [], [], [], []
     try:
         for qpos in log.qpos[::stride]:
             frames = renderer.render(qpos, CAMERAS)
             cubes = renderer.data.xpos[bodies]  # (3, 3) [m]
+            edges = renderer.data.xmat[bodies].reshape(-1, 3, 3)[:, :, 0]  # cube x axes
             for cam in CAMERAS:
                 uv, inside = project(renderer.model, renderer.data, cam, cubes, 256, 256)
                 images.append(frames[cam])
                 uvs.append(uv)
                 seen.append(inside)
+                angles.append(
+                    image_angle(renderer.model, renderer.data, cam, cubes, edges, 256, 256)
+                )
     finally:
         renderer.close()
-    return np.stack(images), np.stack(uvs).astype(np.float32), np.stack(seen)
+    f32 = np.float32
+    return np.stack(images), np.stack(uvs).astype(f32), np.stack(seen), np.stack(angles).astype(f32)
 
 
 @contextmanager
@@ -111,7 +119,7 @@ def _render_all(args: argparse.Namespace, path: Path) -> None:
     from policy.train.pretrain.vision import CubeViews
 
     seeds = range(args.seed, args.seed + args.episodes)
-    parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    parts: list[tuple[np.ndarray, ...]] = []
     with ProcessPoolExecutor(max(1, args.workers), mp_context=get_context("spawn")) as pool:
         jobs = pool.map(episode_views, seeds, [args.stride] * len(seeds))
         for part in tqdm(jobs, total=len(seeds), desc="renders", unit="ep", file=sys.stderr):
@@ -120,6 +128,11 @@ def _render_all(args: argparse.Namespace, path: Path) -> None:
     tmp = path.with_name(path.stem + ".tmp.npz")
     views.save(tmp)
     tmp.rename(path)
+
+
+def _rounded(x: float) -> float | None:
+    """JSON has no NaN: a score the views cannot give (no angles labelled) is null."""
+    return None if np.isnan(x) else round(x, 2)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -167,6 +180,7 @@ def run(args: argparse.Namespace) -> int:
         "cell_accuracy": round(score.cell_accuracy, 4),
         "visible_accuracy": round(score.visible_accuracy, 4),
         "median_error_px": round(score.median_error_px, 2),
+        "median_angle_error_deg": _rounded(score.median_angle_error_deg),
         **grounding,
         "render_s": round(render_s, 1),
         "wall_s": round(time.perf_counter() - t0, 1),
@@ -175,7 +189,8 @@ def run(args: argparse.Namespace) -> int:
     (out / "pretrain.json").write_text(json.dumps(summary, indent=2))
     print(
         f"held-out views: the cube's token right in {score.visible_accuracy:.0%} of visible "
-        f"cubes (median error {score.median_error_px:.1f} px of 256)"
+        f"cubes (median error {score.median_error_px:.1f} px of 256; angle of its faces "
+        f"{score.median_angle_error_deg:.1f} deg off, 22.5 is a guess)"
     )
     if grounding:
         print(

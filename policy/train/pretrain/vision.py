@@ -7,8 +7,12 @@ pose, where only the image says where the cube is, it heads for the average plac
 (benchmarks/README.md, "Learning"). This module pretrains the encoder on labelled sim renders:
 for each camera image and each cube colour, which of SmolVLA's 64 visual tokens (an 8 x 8 grid
 of 16 px cells over the 128 px image, after SmolVLM's 2 x 2 pixel shuffle) holds the cube's
-centre, or none (out of view), and where in the image that token says the cube is; and, from
-the mean of all tokens, where each visible cube is. So the features of the token holding a cube
+centre, or none (out of view), where in the image that token says the cube is, and at what
+angle the cube's faces appear in the image (modulo 90 deg, as cos 4a and sin 4a: a cube looks
+the same turned by a quarter); and, from the mean of all tokens, where each visible cube is.
+The angle is what a grasp needs that the position does not: a policy trained on position
+labels alone closes its jaws across the cube's corners (benchmarks/README.md, ninth session).
+So the features of the token holding a cube
 carry its absolute image position (SmolVLA's layers see token order only through a 1-D rotary
 position, not the 8 x 8 grid), and so do the tokens together. The heads are linear layers on the
 connector's output tokens, i.e. on exactly what SmolVLA's VLM layers receive.
@@ -18,7 +22,8 @@ connector's output tokens, i.e. on exactly what SmolVLA's VLM layers receive.
 `finetune --policy DIR` then trains on demonstrations.
 
 Images are uint8 (N, H, W, 3) RGB, resized as SmolVLA resizes them (`resize_with_pad`) and
-scaled to [-1, 1]; pixel coordinates (u, v) [px] are in the image as given.
+scaled to [-1, 1]; pixel coordinates (u, v) [px] are in the image as given; angles [rad] are
+measured in the image, atan2(dv, du) of a cube's x edge (`scenes.camera.image_angle`).
 """
 
 from __future__ import annotations
@@ -51,11 +56,14 @@ SIZE = "small"  # the SmolVLM shape this pretrains (`policy.smolvla.offline.SIZE
 @dataclass(frozen=True)
 class CubeViews:
     """Labelled camera images: `images` uint8 (N, H, W, 3); `uv` (N, C, 2) [px] the centre of
-    cube c in image n; `visible` (N, C) whether it is in front of the camera and in the image."""
+    cube c in image n; `visible` (N, C) whether it is in front of the camera and in the image;
+    `angle` (N, C) [rad] the image angle of cube c's x edge (NaN: not measurable), or None for
+    views rendered before angles were labelled (then no angle is learned)."""
 
     images: np.ndarray
     uv: np.ndarray
     visible: np.ndarray
+    angle: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = len(self.images)
@@ -64,25 +72,31 @@ class CubeViews:
         want = (n, self.uv.shape[1])
         if self.uv.shape[:1] != (n,) or self.uv.shape[2:] != (2,) or self.visible.shape != want:
             raise ValueError(f"uv {self.uv.shape} / visible {self.visible.shape} do not fit N={n}")
+        if self.angle is not None and self.angle.shape != want:
+            raise ValueError(f"angle {self.angle.shape} does not fit (N, C) = {want}")
 
     def __len__(self) -> int:
         return len(self.images)
+
+    def _take(self, sl: slice) -> CubeViews:
+        angle = None if self.angle is None else self.angle[sl]
+        return CubeViews(self.images[sl], self.uv[sl], self.visible[sl], angle)
 
     def split(self, held_out: float, align: int = 2) -> tuple[CubeViews, CubeViews]:
         """(first 1 - held_out, last held_out) of the views, in order; the cut falls on a
         multiple of `align` (2: a tick's top and wrist views stay together)."""
         cut = len(self) - max(align, round(held_out * len(self) / align) * align)
-        a = CubeViews(self.images[:cut], self.uv[:cut], self.visible[:cut])
-        b = CubeViews(self.images[cut:], self.uv[cut:], self.visible[cut:])
-        return a, b
+        return self._take(slice(None, cut)), self._take(slice(cut, None))
 
     def save(self, path: Path) -> None:
-        np.savez(path, images=self.images, uv=self.uv, visible=self.visible)
+        extra = {} if self.angle is None else {"angle": self.angle}
+        np.savez(path, images=self.images, uv=self.uv, visible=self.visible, **extra)
 
     @classmethod
     def load(cls, path: Path) -> CubeViews:
         with np.load(path) as z:
-            return cls(z["images"], z["uv"], z["visible"])
+            angle = z["angle"] if "angle" in z.files else None
+            return cls(z["images"], z["uv"], z["visible"], angle)
 
 
 def grid_side(size: str = SIZE) -> int:
@@ -113,10 +127,29 @@ def targets(views: CubeViews, grid: int) -> tuple[torch.Tensor, torch.Tensor]:
     return torch.from_numpy(cell), torch.from_numpy(where)
 
 
+def angle_targets(views: CubeViews) -> tuple[torch.Tensor, torch.Tensor]:
+    """(target (N, C, 2) float: cos 4a, sin 4a of each cube's image angle a; known (N, C) bool:
+    visible with a measurable angle). All unknown when `views.angle` is None."""
+    if views.angle is None:
+        n, c = views.visible.shape
+        return torch.zeros(n, c, 2), torch.zeros(n, c, dtype=torch.bool)
+    a = np.nan_to_num(views.angle)
+    target = np.stack([np.cos(4 * a), np.sin(4 * a)], axis=-1).astype(np.float32)
+    known = views.visible & np.isfinite(views.angle)
+    return torch.from_numpy(target), torch.from_numpy(known)
+
+
+def quarter_turn_error(pred: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """|pred - truth| [rad] of angles modulo 90 deg, in [0, pi/4]."""
+    d = np.mod(pred - truth + np.pi / 4, np.pi / 2) - np.pi / 4
+    return np.abs(d)
+
+
 class CubeFinder(nn.Module):
     """SmolVLM's vision encoder and connector with a per-token head: for each of C colours a
-    logit that this token holds the cube and where (u, v in [0, 1]) it says the cube is; a
-    learned "not in view" logit per colour; and where each cube is from the mean token."""
+    logit that this token holds the cube, where (u, v in [0, 1]) it says the cube is and the
+    cube's image angle (cos 4a, sin 4a); a learned "not in view" logit per colour; and where
+    each cube is from the mean token."""
 
     def __init__(self, colors: int, size: str = SIZE, cache_dir: Path | None = None) -> None:
         super().__init__()
@@ -127,28 +160,38 @@ class CubeFinder(nn.Module):
         self.connector = vlm.model.connector
         width = vlm.config.text_config.hidden_size
         self.colors = colors
-        self.head = nn.Linear(width, colors * 3)
+        self.head = nn.Linear(width, colors * 5)
         self.null = nn.Parameter(torch.zeros(colors))
         self.pooled = nn.Linear(width, colors * 2)
 
-    def forward(self, pixels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def forward(
+        self, pixels: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """pixels (B, 3, S, S) -> (logits (B, C, T + 1), where per token (B, C, T, 2), where
-        from the mean token (B, C, 2))."""
+        from the mean token (B, C, 2), cos 4a and sin 4a per token (B, C, T, 2))."""
         tokens = self.connector(self.vision_model(pixel_values=pixels).last_hidden_state)
-        out = self.head(tokens)  # (B, T, 3C)
+        out = self.head(tokens)  # (B, T, 5C)
         b, t, _ = out.shape
         c = self.colors
         logits = out[..., :c].transpose(1, 2)  # (B, C, T)
         logits = torch.cat([logits, self.null.expand(b, c).unsqueeze(-1)], dim=-1)
-        where = torch.sigmoid(out[..., c:].view(b, t, c, 2).transpose(1, 2))
+        where = torch.sigmoid(out[..., c : 3 * c].view(b, t, c, 2).transpose(1, 2))
+        turn = torch.tanh(out[..., 3 * c :].view(b, t, c, 2).transpose(1, 2))
         pooled = torch.sigmoid(self.pooled(tokens.mean(1)).view(b, c, 2))
-        return logits, where, pooled
+        return logits, where, pooled, turn
 
 
 def _loss(
-    finder: CubeFinder, pixels: torch.Tensor, cell: torch.Tensor, where: torch.Tensor
+    finder: CubeFinder,
+    pixels: torch.Tensor,
+    cell: torch.Tensor,
+    where: torch.Tensor,
+    turn: torch.Tensor,
+    known: torch.Tensor,
 ) -> torch.Tensor:
-    logits, per_token, pooled = finder(pixels)
+    """Cross-entropy of the token, L1 of where (per token and pooled), and L1 of (cos 4a,
+    sin 4a) at the cube's own token where its angle is `known`."""
+    logits, per_token, pooled, per_token_turn = finder(pixels)
     ce = nn.functional.cross_entropy(logits.flatten(0, 1), cell.flatten())
     t = logits.shape[-1] - 1
     seen = cell < t  # (B, C)
@@ -157,7 +200,12 @@ def _loss(
     idx = cell.clamp(max=t - 1)[..., None, None].expand(-1, -1, 1, 2)
     picked = per_token.gather(2, idx).squeeze(2)  # (B, C, 2)
     l1 = nn.functional.l1_loss
-    return ce + 4.0 * (l1(picked[seen], where[seen]) + l1(pooled[seen], where[seen]))
+    loss = ce + 4.0 * (l1(picked[seen], where[seen]) + l1(pooled[seen], where[seen]))
+    known = known & seen
+    if known.any():
+        angle = per_token_turn.gather(2, idx).squeeze(2)  # (B, C, 2)
+        loss = loss + l1(angle[known], turn[known])
+    return loss
 
 
 @dataclass(frozen=True)
@@ -167,6 +215,8 @@ class Localisation:
     cell_accuracy: float  # fraction of (view, colour) whose cell (or "not in view") is right
     visible_accuracy: float  # the same over visible cubes only
     median_error_px: float  # median distance [px] of predicted to true centre, visible cubes
+    median_angle_error_deg: float  # median image-angle error [deg] (mod 90), visible cubes;
+    # NaN when the views carry no angles. 22.5 is chance (a uniform guess).
 
 
 @torch.no_grad()
@@ -176,22 +226,30 @@ def localise(finder: CubeFinder, views: CubeViews, batch: int = 64) -> Localisat
     grid = grid_side()
     cell, _ = targets(views, grid)
     t = grid * grid
-    cells, uvs = [], []
+    cells, uvs, turns = [], [], []
     for i in range(0, len(views), batch):
-        logits, per_token, _ = finder(preprocess(views.images[i : i + batch]))
+        logits, per_token, _, per_token_turn = finder(preprocess(views.images[i : i + batch]))
         best = logits.argmax(-1)  # (B, C)
         idx = best.clamp(max=t - 1)[..., None, None].expand(-1, -1, 1, 2)
         cells.append(best.numpy())
         uvs.append(per_token.gather(2, idx).squeeze(2).numpy() * views.images.shape[2])
+        turns.append(per_token_turn.gather(2, idx).squeeze(2).numpy())
     pred = np.concatenate(cells)
     uv = np.concatenate(uvs)
+    turn = np.concatenate(turns)  # (N, C, 2): cos 4a, sin 4a
     truth = cell.numpy()
     vis = views.visible
     err = np.linalg.norm(uv - views.uv, axis=-1)[vis & (pred < t)]
+    angle_err = np.array([])
+    if views.angle is not None:
+        found = vis & (pred < t) & np.isfinite(views.angle)
+        pred_angle = np.arctan2(turn[..., 1], turn[..., 0]) / 4
+        angle_err = np.rad2deg(quarter_turn_error(pred_angle, views.angle))[found]
     return Localisation(
         cell_accuracy=float((pred == truth).mean()),
         visible_accuracy=float((pred == truth)[vis].mean()) if vis.any() else float("nan"),
         median_error_px=float(np.median(err)) if err.size else float("nan"),
+        median_angle_error_deg=float(np.median(angle_err)) if angle_err.size else float("nan"),
     )
 
 
@@ -220,12 +278,13 @@ def pretrain(
     finder = CubeFinder(views.uv.shape[1], cache_dir=cache_dir)
     pixels = torch.cat([preprocess(views.images[i : i + 256]) for i in range(0, len(views), 256)])
     cell, where = targets(views, grid_side())
+    turn, known = angle_targets(views)
     opt = torch.optim.AdamW(finder.parameters(), lr=lr, weight_decay=1e-4)
     sched = warmup_cosine(opt, steps)
     finder.train()
     for step in range(steps):
         idx = torch.from_numpy(rng.integers(0, len(views), batch_size))
-        loss = _loss(finder, pixels[idx], cell[idx], where[idx])
+        loss = _loss(finder, pixels[idx], cell[idx], where[idx], turn[idx], known[idx])
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -271,10 +330,12 @@ __all__ = [
     "CubeFinder",
     "CubeViews",
     "Localisation",
+    "angle_targets",
     "localise",
     "make_base",
     "preprocess",
     "pretrain",
+    "quarter_turn_error",
     "targets",
     "warmup_cosine",
     "write_base",
