@@ -1,4 +1,5 @@
-"""Shared fixtures: a running playground on a free loopback port."""
+"""Shared fixtures: a default tabletop per test module, and a running playground on a free
+loopback port."""
 
 from __future__ import annotations
 
@@ -12,12 +13,19 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 from policy.data.realtime import no_realtime  # noqa: E402
+from scenes.env import TabletopEnv  # noqa: E402
 
 # Before any test starts a thread: a test that encodes video (SVT-AV1) must not turn pytest's
 # threads SCHED_FIFO, which would starve the servers and Chromium it starts (realtime.py).
 no_realtime()
 
 ARTIFACTS = Path(__file__).resolve().parent / "artifacts"
+
+
+@pytest.fixture(scope="module")
+def env() -> TabletopEnv:
+    """A default tabletop (no randomisation), shared by one module's tests, which reset it."""
+    return TabletopEnv()
 
 
 @pytest.fixture

@@ -16,11 +16,6 @@ from scenes.tasks import Task, make_task
 
 
 @pytest.fixture(scope="module")
-def env() -> TabletopEnv:
-    return TabletopEnv()
-
-
-@pytest.fixture(scope="module")
 def expert(env: TabletopEnv) -> ScriptedExpert:
     return ScriptedExpert(env.model)
 

@@ -23,11 +23,6 @@ from scenes.tasks import make_task
 
 
 @pytest.fixture(scope="module")
-def env() -> TabletopEnv:
-    return TabletopEnv()
-
-
-@pytest.fixture(scope="module")
 def expert(env: TabletopEnv) -> ScriptedExpert:
     return ScriptedExpert(env.model)
 

@@ -55,11 +55,6 @@ class PanPolicy:
         self.calls.clear()
 
 
-@pytest.fixture(scope="module")
-def env() -> TabletopEnv:
-    return TabletopEnv()
-
-
 def test_episode_succeeds_and_stops_at_success(env: TabletopEnv) -> None:
     task, policy = PanTask(), PanPolicy()
     r = run_episode(env, task, policy, seed=3, latency_s=0.5, threshold=0.7)

@@ -18,11 +18,6 @@ from scenes.tabletop import (
 )
 
 
-@pytest.fixture(scope="module")
-def env() -> TabletopEnv:
-    return TabletopEnv()
-
-
 def test_model_compiles_and_everything_is_named(env: TabletopEnv) -> None:
     m = env.model
     for j in range(m.njnt):

@@ -17,11 +17,6 @@ INSTANCES: dict[str, Task] = {
 }
 
 
-@pytest.fixture(scope="module")
-def env() -> TabletopEnv:
-    return TabletopEnv()
-
-
 def test_every_registered_task_is_covered() -> None:
     assert set(INSTANCES) == set(TASKS)
 
