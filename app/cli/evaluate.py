@@ -41,9 +41,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true", help="print a JSON summary as the last line")
     p.add_argument("--latency", type=float, default=0.0, help="compute latency [s] (default 0)")
     p.add_argument(
-        "--threshold", type=float, default=0.7, help="request when queue/H <= G; 0 = sync"
+        "--threshold",
+        type=float,
+        help="request when queue/H <= G; 0 = sync (default: the policy's card, else 0.7)",
     )
-    p.add_argument("--aggregate", default="weighted_average", help="overlap aggregate function")
+    p.add_argument(
+        "--aggregate",
+        help="overlap aggregate function (default: the policy's card, else weighted_average)",
+    )
     p.add_argument("--inference", default="fast", metavar="NAME", help=INFERENCE_HELP)
     p.set_defaults(func=run)
 
@@ -53,14 +58,15 @@ def _check_args(args: argparse.Namespace) -> Any:
     from policy.runtime.queue import UnknownAggregateError, get_aggregate
 
     task = task_and_episodes(args.task, args.episodes)
-    if not 0.0 <= args.threshold <= 1.0:
+    if args.threshold is not None and not 0.0 <= args.threshold <= 1.0:
         raise CliError(f"--threshold G must be in [0, 1] (0 = synchronous), got {args.threshold}")
     if not (args.latency >= 0.0 and math.isfinite(args.latency)):
         raise CliError(f"--latency must be >= 0 seconds, got {args.latency}")
-    try:
-        get_aggregate(args.aggregate)
-    except UnknownAggregateError as e:
-        raise CliError(str(e)) from None
+    if args.aggregate is not None:
+        try:
+            get_aggregate(args.aggregate)
+        except UnknownAggregateError as e:
+            raise CliError(str(e)) from None
     if args.instruction is not None and args.policy == "scripted":
         from policy.expert.instructions import InstructionError, parse_instruction
 
@@ -80,6 +86,25 @@ def _check_args(args: argparse.Namespace) -> Any:
             if f.exists():
                 raise CliError(f"{f} exists; choose another --video DIR (nothing is overwritten)")
     return task
+
+
+def _resolve_async(args: argparse.Namespace, policy: Any) -> None:
+    """Fill `--threshold` / `--aggregate` left out with the policy's own card's settings
+    (`recommended_async`; the starter's), else the controller's defaults. `args.async_from`
+    says, per setting, what decided: "flag", "card" or "default"."""
+    from policy.runtime.controller import AsyncConfig, recommended_async
+
+    card = recommended_async(policy)
+    base = card or AsyncConfig()
+    fallback = "card" if card is not None else "default"
+    args.async_from = {
+        "threshold": fallback if args.threshold is None else "flag",
+        "aggregate": fallback if args.aggregate is None else "flag",
+    }
+    if args.threshold is None:
+        args.threshold = base.threshold
+    if args.aggregate is None:
+        args.aggregate = base.aggregate
 
 
 def _video_path(directory: Path, seed: int) -> Path:
@@ -103,6 +128,7 @@ def run(args: argparse.Namespace) -> int:
         wait=True,  # every episode runs the same path: results do not depend on timing
         say=lambda text: print(text, file=sys.stderr, flush=True),
     )
+    _resolve_async(args, policy)
     if args.video is not None:
         args.video.mkdir(parents=True, exist_ok=True)
     stride = CONTROL_HZ // args.video_fps
@@ -189,6 +215,7 @@ def _summary(args: argparse.Namespace, task: Any, results: list, videos: list) -
         "latency_s": args.latency,
         "threshold": args.threshold,
         "aggregate": args.aggregate,
+        "async_from": args.async_from,
         "successes": len(ok),
         "success_rate": len(ok) / len(results),
         "mean_time_to_success_s": _finite(float(np.mean(ok))) if ok else None,
@@ -217,8 +244,10 @@ def _summary(args: argparse.Namespace, task: Any, results: list, videos: list) -
 
 def _print_table(s: dict[str, Any]) -> None:
     mode = "sync" if s["threshold"] == 0 else f"async g={s['threshold']:g}"
+    src = s["async_from"]
     print(f"{s['task']} | policy {s['policy']} | {s['instruction']!r} | "
-          f"latency {s['latency_s']:g} s, {mode}, {s['aggregate']}")  # fmt: skip
+          f"latency {s['latency_s']:g} s, {mode} ({src['threshold']}), {s['aggregate']} "
+          f"({src['aggregate']})")  # fmt: skip
     print(f"{'seed':>6} {'success':>7} {'time [s]':>8} {'actions':>7} {'idle':>5} "
           f"{'chunks':>6} {'errors':>6} {'lifted':>6}")  # fmt: skip
     for e in s["per_episode"]:

@@ -91,10 +91,13 @@ def quick_eval(
 ) -> QuickEval:
     """Run `spec` on the task `instruction` asks for, `episodes` seeds from `seed`, headless
     and step-locked (`app.runtime.rollout.run_episode`), on the `inference` path the app
-    serves (waiting for the fast path as `eval` does). Blocks: call from a worker thread."""
+    serves (waiting for the fast path as `eval` does) and at the async settings the policy
+    recommends (its card's, else the defaults), as `eval` runs it. Blocks: call from a worker
+    thread."""
     import math
 
     from app.runtime.rollout import run_episode
+    from policy.runtime.controller import AsyncConfig, recommended_async
     from scenes.env import TabletopEnv
     from scenes.tasks import TaskSpec
 
@@ -102,9 +105,18 @@ def quick_eval(
     task = TaskSpec.parse(task_name).build()
     env = TabletopEnv()
     policy = load_policy(spec, env.model, inference=inference, wait=True)
+    settings = recommended_async(policy) or AsyncConfig()  # as `eval` runs it
     times = []
     for i in range(episodes):
-        r = run_episode(env, task, policy, seed=seed + i, instruction=instruction)
+        r = run_episode(
+            env,
+            task,
+            policy,
+            seed=seed + i,
+            instruction=instruction,
+            threshold=settings.threshold,
+            aggregate=settings.aggregate,
+        )
         if r.success:
             times.append(r.time_s)
         if on_episode is not None:

@@ -18,7 +18,12 @@ import numpy as np
 from app.limits import INSTRUCTION_MAX_CHARS
 from app.runtime.observe import SnapshotCameras, observation
 from policy.expert.instructions import parse_instruction
-from policy.runtime.controller import AsyncConfig, AsyncController, ControllerStatus
+from policy.runtime.controller import (
+    AsyncConfig,
+    AsyncController,
+    ControllerStatus,
+    recommended_async,
+)
 from policy.runtime.latency import LatencyPolicy
 from policy.runtime.workers import ThreadWorker
 from policy.types import Policy
@@ -119,13 +124,15 @@ class PolicyRuntime:
             self._slow.latency_s = latency_s
 
     def swap_policy(self, policy: Policy) -> None:
-        """Replace the running policy without a restart; the current run stops."""
+        """Replace the running policy without a restart; the current run stops. The async
+        settings become the ones the new policy recommends (`recommended_async`), if it names
+        any; otherwise the current ones stay."""
         with self._lock:
             self._swap(policy)
 
     def _swap(self, policy: Policy) -> None:
         old_worker = self.worker
-        config = self.controller.config
+        config = recommended_async(policy) or self.controller.config
         self.policy = policy
         self.worker = self._make_worker(policy)
         self.controller.stop()

@@ -33,7 +33,7 @@ from app.ui.panels.teleop import TeleopPanel
 from app.ui.refresh import RefreshLoop
 from app.ui.scene_stream import SceneStreamer
 from app.ui.text import md_escape, plain
-from policy.runtime.controller import AsyncConfig
+from policy.runtime.controller import AsyncConfig, recommended_async
 from scenes.env import TabletopEnv
 from scenes.so100 import MOTOR_NAMES, so100_limits
 
@@ -78,7 +78,10 @@ class Playground:
         self.joints = JointTargetDriver()
         self.sim.set_driver(self.joints)
         self.runtime = PolicyRuntime(
-            self.env.model, policy, AsyncConfig(), on_images=self._show_policy_images
+            self.env.model,
+            policy,
+            recommended_async(policy) or AsyncConfig(),
+            on_images=self._show_policy_images,
         )
         self.teleop = TeleopDriver(self.env.model)
         self.recorder = Recorder(self.sim, config.data_dir)

@@ -58,6 +58,13 @@ class AsyncConfig:
         get_aggregate(self.aggregate)
 
 
+def recommended_async(policy: object) -> AsyncConfig | None:
+    """The async settings `policy` recommends for itself (`async_settings`: a SmolVLA
+    checkpoint whose card names the g and aggregate it was measured at), or None."""
+    settings = getattr(policy, "async_settings", None)
+    return settings if isinstance(settings, AsyncConfig) else None
+
+
 @dataclass(frozen=True)
 class ControllerStatus:
     """A copy of the controller's state for the UI and the log."""
@@ -288,4 +295,5 @@ __all__ = [
     "InferenceResult",
     "InlineWorker",
     "ThreadWorker",
+    "recommended_async",
 ]

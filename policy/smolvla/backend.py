@@ -41,12 +41,14 @@ from lerobot.policies.smolvla import SmolVLAPolicy
 from lerobot.processor import PolicyProcessorPipeline
 
 from policy.features import ACTION, CAMERAS, STATE
+from policy.runtime.controller import AsyncConfig
 from policy.smolvla.checkpoint import (
     CheckpointError,
     CheckpointMismatch,
     check_features,
     check_stats,
     is_hub_id,
+    read_async_settings,
     read_config,
     resolve_checkpoint,
 )
@@ -119,11 +121,14 @@ class SmolVLABackend:
         name: str,
         *,
         fast: str | None = DEFAULT_FAST,
+        async_settings: AsyncConfig | None = None,
     ) -> None:
         """`camera_keys`: scene camera -> the checkpoint's image key it feeds. `fast`: a preset
         name of `policy.smolvla.fast.accelerate.PRESETS` to build in the background and switch to
-        (CPU only), or None for stock lerobot; an unknown name raises ValueError listing them."""
+        (CPU only), or None for stock lerobot; an unknown name raises ValueError listing them.
+        `async_settings`: the threshold g and aggregate the checkpoint's card recommends."""
         self.policy = policy
+        self.async_settings = async_settings
         self.pre = preprocessor
         self.post = postprocessor
         self.camera_keys = dict(camera_keys)
@@ -186,6 +191,7 @@ class SmolVLABackend:
         ckpt = _resolve_spec(spec)
         cfg_dict = read_config(ckpt)
         camera_keys = check_features(cfg_dict, scene_cameras)
+        async_settings = read_async_settings(ckpt)
         for f in ("policy_preprocessor.json", "policy_postprocessor.json"):
             if not (ckpt / f).is_file():
                 raise CheckpointError(
@@ -213,7 +219,15 @@ class SmolVLABackend:
         if post_stats is None or ACTION not in post_stats:
             raise CheckpointMismatch(f"{ckpt} (postprocessor) has no stats for '{ACTION}'")
         log.info("loaded %s on %s; cameras %s", ckpt, device, camera_keys)
-        return cls(policy, pre, post, camera_keys, name or str(spec), fast=fast)
+        return cls(
+            policy,
+            pre,
+            post,
+            camera_keys,
+            name or str(spec),
+            fast=fast,
+            async_settings=async_settings,
+        )
 
     # ---- Policy protocol ----------------------------------------------------------------
     def infer(self, obs: Observation) -> ActionChunk:

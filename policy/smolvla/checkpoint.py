@@ -5,6 +5,10 @@ A checkpoint is lerobot's `pretrained_model` layout (`config.json`, `model.safet
 name the training run dir `OUT`, `OUT/checkpoints/last/pretrained_model`, or the
 `pretrained_model` dir itself; `resolve_checkpoint` accepts all three.
 
+`read_async_settings` reads the asynchronous-inference settings a checkpoint recommends for
+itself (its `card.json`'s `async` block: threshold g, aggregate function), the settings it was
+measured at.
+
 `check_features` compares the checkpoint's declared features with this scene (state [6] and
 action [6] in SO-100 units, cameras `top` / `wrist`) and returns which checkpoint image key each
 scene camera feeds: our own checkpoints use `observation.images.top/wrist`, `smolvla_base`-style
@@ -19,6 +23,7 @@ from pathlib import Path
 from typing import Any, Final
 
 from policy.features import ACTION, CAMERAS, IMAGE_PREFIX, STATE, image_key
+from policy.runtime.controller import AsyncConfig
 
 #: Files a `pretrained_model` dir must hold.
 REQUIRED_FILES: Final = ("config.json", "model.safetensors")
@@ -92,6 +97,56 @@ def read_config(ckpt: Path) -> dict[str, Any]:
     return cfg
 
 
+#: The file beside `config.json` that describes a checkpoint (what it is, what it scored).
+CARD: Final = "card.json"
+
+
+def read_async_settings(ckpt: Path) -> AsyncConfig | None:
+    """The async settings `ckpt/card.json` recommends (`{"async": {"threshold": g,
+    "aggregate": name}}`), or None where there is no card or it names none. A card that is
+    unreadable or names a bad g or an unknown aggregate raises `CheckpointError`: a
+    checkpoint that would silently run at other settings than it says is malformed."""
+    f = ckpt / CARD
+    if not f.is_file():
+        return None
+    try:
+        card = json.loads(f.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"{f} is not valid JSON: {e}") from e
+    block = card.get("async") if isinstance(card, dict) else None
+    if block is None:
+        return None
+    if not isinstance(block, dict) or set(block) - {"threshold", "aggregate", "why"}:
+        raise CheckpointError(
+            f"{f}: 'async' must be an object with 'threshold' and/or 'aggregate' (and 'why')"
+        )
+    g = block.get("threshold", AsyncConfig.threshold)
+    if isinstance(g, bool) or not isinstance(g, int | float):
+        raise CheckpointError(f"{f}: async threshold must be a number in [0, 1], got {g!r}")
+    try:
+        return AsyncConfig(float(g), str(block.get("aggregate", AsyncConfig.aggregate)))
+    except ValueError as e:  # g out of range (NaN too), or an unknown aggregate
+        raise CheckpointError(f"{f}: {e}") from None
+
+
+def write_async_card(ckpt: Path, settings: AsyncConfig, what: str) -> Path:
+    """Give `ckpt` a `card.json` recommending `settings` (keeping a card it has, with its
+    `async` block replaced); `what` says where the checkpoint came from. Returns the file."""
+    f = ckpt / CARD
+    card: dict[str, Any] = {"what": what}
+    if f.is_file():
+        try:
+            old = json.loads(f.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise CheckpointError(f"{f} is not valid JSON: {e}") from e
+        card = old if isinstance(old, dict) else card
+    card["async"] = {"threshold": settings.threshold, "aggregate": settings.aggregate}
+    tmp = f.with_name(f.name + ".tmp")
+    tmp.write_text(json.dumps(card, indent=2) + "\n")
+    tmp.replace(f)
+    return f
+
+
 def _shape(feature: Any, key: str) -> tuple[int, ...]:
     try:
         return tuple(int(d) for d in feature["shape"])
@@ -163,11 +218,14 @@ def check_stats(stats: dict[str, dict[str, Any]] | None, where: str) -> None:
 
 __all__ = [
     "BASE_CAMERA_ALIASES",
+    "CARD",
     "CheckpointError",
     "CheckpointMismatch",
     "check_features",
     "check_stats",
     "is_hub_id",
+    "read_async_settings",
     "read_config",
     "resolve_checkpoint",
+    "write_async_card",
 ]

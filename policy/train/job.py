@@ -10,7 +10,9 @@ snapshots. `cancel()` terminates the group; the checkpoints saved before stay in
 from scratch on a locally built SmolVLM), a checkpoint PATH (`--policy.path`), or a Hub id
 (online only). lerobot 0.6.1 normalizes with the training dataset's stats also when finetuning
 from a path (the lerobot#1763 fix); after training the checkpoint's action stats are compared
-with the dataset's, loudly.
+with the dataset's, loudly. A base whose card names async settings (the starter: g and the
+aggregate it was measured at) passes them on: each checkpoint saved gets a `card.json` naming
+them, so a finetuned starter runs, and is evaluated, as its base does.
 """
 
 from __future__ import annotations
@@ -28,11 +30,14 @@ from typing import Final
 from policy.data.store import copy_dataset, held
 from policy.features import IMAGE_PREFIX
 from policy.net import hub_offline
+from policy.runtime.controller import AsyncConfig
 from policy.smolvla.checkpoint import (
     BASE_CAMERA_ALIASES,
     check_features,
     is_hub_id,
+    read_async_settings,
     read_config,
+    write_async_card,
 )
 from policy.smolvla.offline import DEFAULT_CACHE
 from policy.train.args import SCRATCH_BASES, base_args, base_checkpoint, check_trained_stats
@@ -160,6 +165,8 @@ class FinetuneJob:
         self._cancel = threading.Event()
         self._thread: threading.Thread | None = None
         self._t0 = 0.0
+        #: The async settings the base's card recommends; its checkpoints inherit them.
+        self.base_async: AsyncConfig | None = None
 
     # ---- control ------------------------------------------------------------------------
     def start(self) -> None:
@@ -188,6 +195,7 @@ class FinetuneJob:
         elif req.policy not in SCRATCH_BASES:
             base = base_checkpoint(req.policy, req.cache_dir)
             mapping = check_features(read_config(base), infos[0].cameras)
+            self.base_async = read_async_settings(base)
             rename = {IMAGE_PREFIX + c: k for c, k in mapping.items() if k != IMAGE_PREFIX + c}
         self._lock.acquire(f"pid {os.getpid()}, out {req.out_dir}")
         try:
@@ -285,6 +293,9 @@ class FinetuneJob:
             self._tail.append("$ " + " ".join(cmd))
             code = self._train(cmd)
             ckpt = repair_last_link(req.out_dir)
+            if self.base_async is not None:
+                for saved in sorted(req.out_dir.glob("checkpoints/*/pretrained_model")):
+                    write_async_card(saved, self.base_async, f"finetuned from {req.policy}")
             self._set(checkpoint=ckpt)
             if self._cancel.is_set():
                 self._set(state="cancelled")

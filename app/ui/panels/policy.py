@@ -26,6 +26,7 @@ from app.runtime.policy_runtime import InstructionRefused, PolicyRuntime
 from app.runtime.sim_thread import SimThread
 from app.ui.refresh import RefreshLoop
 from app.ui.text import md_escape
+from policy.runtime.controller import ControllerStatus
 from policy.runtime.queue import AGGREGATE_FUNCTIONS
 from scenes.so100 import so100_to_sim
 from scenes.tabletop import ARM_JOINTS, TCP_SITE
@@ -96,6 +97,7 @@ class PolicyPanel:
         self._plot: deque[tuple[float, float, float]] = deque(maxlen=PLOT_WINDOW)
         self._executed: deque[np.ndarray] = deque(maxlen=EXECUTED_WINDOW)
         self._last_error: str | None = None
+        self._settings_of: object = runtime.policy  # the policy the async widgets show
         # The message is two lines: the run's state, and the last refused instruction (if any
         # since that run started). Separate, so the previous run's "Done" never hides a refusal.
         self._run_line, self._refusal_line = "", ""
@@ -135,7 +137,8 @@ class PolicyPanel:
     def _build_queue_views(self) -> None:
         """The queue gauge, the counters and the queue / latency plot."""
         gui = self.server.gui
-        self.gauge = gui.add_html(gauge_html(0, self.runtime.policy.chunk_size, 0.7, "idle"))
+        g = self.runtime.controller.config.threshold
+        self.gauge = gui.add_html(gauge_html(0, self.runtime.policy.chunk_size, g, "idle"))
         self.counters = gui.add_markdown("")
         self.plot = gui.add_uplot(
             data=(np.zeros(2), np.zeros(2), np.zeros(2)),
@@ -273,6 +276,7 @@ class PolicyPanel:
         snap = self.sim.latest()
         with self.server.atomic():
             self.gauge.content = gauge_html(st.queue_size, st.chunk_size, st.threshold, st.state)
+            self._show_settings_of_a_new_policy(st)
             lat = "–" if np.isnan(st.latency_mean_s) else f"{1e3 * st.latency_mean_s:.0f} ms"
             p95 = "–" if np.isnan(st.latency_p95_s) else f"{1e3 * st.latency_p95_s:.0f} ms"
             speed = getattr(self.runtime.policy, "speed_status", None)  # SmolVLA: fast path
@@ -295,6 +299,16 @@ class PolicyPanel:
             x, q, lm = (np.array(v) for v in zip(*self._plot, strict=True))
             self.plot.data = (x, q, lm)
             self._draw_paths(snap.tcp)
+
+    def _show_settings_of_a_new_policy(self, st: ControllerStatus) -> None:
+        """After a swap, g and the aggregate may be the new policy's own
+        (`PolicyRuntime.swap_policy`): the widgets show them. Only then, never against a drag
+        in progress."""
+        if self.runtime.policy is self._settings_of:
+            return
+        self._settings_of = self.runtime.policy
+        self.g_slider.value = st.threshold
+        self.agg.value = st.aggregate
 
     def _draw_paths(self, tcp: np.ndarray) -> None:
         self._executed.append(tcp.copy())
