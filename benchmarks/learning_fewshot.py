@@ -15,7 +15,11 @@ Every step is the CLI a user runs, in a subprocess, skipped when its output exis
   - `starter`: no finetune, the shipped starter itself (the baseline);
   (`--starter CKPT` puts another checkpoint in the starter's place in all three);
 - `eval --inference stock` of each on `--held-out` layouts of TASK from `--held-out-seed`
-  (cached as `WORK/evals/<arm>_n<N>_s<seed>_n<n>.json`).
+  (cached as `WORK/evals/<arm>_n<N>_s<seed>_n<n>.json`, with `_g<G>_<AGGREGATE>` added when
+  the settings below are not the defaults), every arm at the same async settings
+  (`--threshold`, `--aggregate`, passed to each eval: a policy whose card names settings, like
+  the starter and what is finetuned from it, would otherwise be scored at its card's, and
+  `small` from scratch at the defaults).
 
 Prints a table and writes `results/<name>.json` and `<name>.png` (success against new demos).
 
@@ -58,12 +62,21 @@ def train(arm: str, n: int, demos: Path, args: argparse.Namespace, log: Path) ->
     return str(model), float(json.loads(timing.read_text())["train_s"])
 
 
+def settings_tag(args: argparse.Namespace) -> str:
+    """The eval cache's suffix for non-default async settings ("" at 0.7 weighted_average)."""
+    if (args.threshold, args.aggregate) == (0.7, "weighted_average"):
+        return ""
+    return f"_g{args.threshold:g}_{args.aggregate}"
+
+
 def evaluate(arm: str, n: int, policy: str, args: argparse.Namespace, log: Path) -> dict:
-    cache = args.work / "evals" / f"{arm}_n{n}_s{args.held_out_seed}_n{args.held_out}.json"
+    name = f"{arm}_n{n}_s{args.held_out_seed}_n{args.held_out}{settings_tag(args)}.json"
+    cache = args.work / "evals" / name
     if not cache.is_file():
         out = run([*CLI, "eval", "--policy", policy, "--task", args.task, "--episodes",
                    str(args.held_out), "--seed", str(args.held_out_seed), "--inference",
-                   "stock", "--json"], log)  # fmt: skip
+                   "stock", "--threshold", f"{args.threshold:g}", "--aggregate",
+                   args.aggregate, "--json"], log)  # fmt: skip
         cache.parent.mkdir(parents=True, exist_ok=True)
         cache.write_text(out)
     return json.loads(cache.read_text())
@@ -106,6 +119,8 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=1e-4, help="peak lr from the starter")
     ap.add_argument("--held-out", type=int, default=20)
     ap.add_argument("--held-out-seed", type=int, default=5000)
+    ap.add_argument("--threshold", type=float, default=0.7, help="every eval's async g")
+    ap.add_argument("--aggregate", default="weighted_average", help="every eval's aggregate")
     ap.add_argument("--work", type=Path, default=ROOT / "benchmarks" / "out" / "fewshot")
     ap.add_argument("--name", default="learning_fewshot", help="results/<name>.json and .png")
     args = ap.parse_args()

@@ -11,7 +11,10 @@ Every step is the CLI a user runs, in a subprocess, and is skipped when its outp
   `--save-every` steps (the base's recipe, `policy/train/recipe.py`, unless `--steps` / `--lr`
   are given);
 - `eval --inference stock` of every checkpoint on `--held-out` layouts per colour from seed
-  5000 (never trained on), each result cached as `WORK/evals/<step>_<colour>_s<seed>_n<n>.json`.
+  5000 (never trained on), each result cached as `WORK/evals/<step>_<colour>_s<seed>_n<n>.json`
+  (`_g<G>_<AGGREGATE>` added for settings other than the defaults), every checkpoint at the
+  async settings `--threshold` / `--aggregate` (0.7, weighted_average: SmolVLA's), passed to
+  each eval, so that a continuation of a carded base is not scored at its card's settings.
 
 Prints a table and writes `results/<name>.json` and `<name>.png` (success against training
 minutes; minutes are the run's wall time on this shared 2-core VM, pro rata per step).
@@ -56,12 +59,15 @@ def run(cmd: list[str], log: Path) -> str:
     return lines[-1] if lines else ""  # lerobot's own tools log on stderr only
 
 
-def evaluate(model: Path, colour: str, seed: int, n: int, cache: Path, log: Path) -> dict:
-    """`eval` of `model` on `pick_place(colour)`, seeds seed..seed+n-1 (cached)."""
+def evaluate(model: Path, colour: str, args: argparse.Namespace, cache: Path, log: Path) -> dict:
+    """`eval` of `model` on `pick_place(colour)`, `--held-out` seeds from `--held-out-seed`, at
+    the async settings of `args` (cached)."""
     if not cache.is_file():
         task = f"pick_place({colour})"
-        out = run([*CLI, "eval", "--policy", str(model), "--task", task, "--episodes", str(n),
-                   "--seed", str(seed), "--inference", "stock", "--json"], log)  # fmt: skip
+        out = run([*CLI, "eval", "--policy", str(model), "--task", task, "--episodes",
+                   str(args.held_out), "--seed", str(args.held_out_seed), "--inference", "stock",
+                   "--threshold", f"{args.threshold:g}", "--aggregate", args.aggregate,
+                   "--json"], log)  # fmt: skip
         cache.parent.mkdir(parents=True, exist_ok=True)
         cache.write_text(out)
     return json.loads(cache.read_text())
@@ -106,9 +112,10 @@ def rows_for(args: argparse.Namespace, work: Path, train_s: float, log: Path) ->
         lifted: dict[str, int] = {"instructed": 0, "other": 0, "none": 0}
         wins = total = 0
         for colour in COLOURS:
-            cache = work / "evals" / f"{step:06d}_{colour}_s{args.held_out_seed}_n{args.held_out}"
-            r = evaluate(ck / "pretrained_model", colour, args.held_out_seed, args.held_out,
-                         cache.with_suffix(".json"), log)  # fmt: skip
+            tag = "" if (args.threshold, args.aggregate) == (0.7, "weighted_average") else (
+                f"_g{args.threshold:g}_{args.aggregate}")  # fmt: skip
+            name = f"{step:06d}_{colour}_s{args.held_out_seed}_n{args.held_out}{tag}.json"
+            r = evaluate(ck / "pretrained_model", colour, args, work / "evals" / name, log)
             row[f"{colour}_success"] = r["successes"] / r["episodes"]
             wins, total = wins + r["successes"], total + r["episodes"]
             for e in r["per_episode"]:
@@ -155,6 +162,8 @@ def main() -> None:
     )
     ap.add_argument("--held-out", type=int, default=10, help="held-out layouts per colour")
     ap.add_argument("--held-out-seed", type=int, default=5000)
+    ap.add_argument("--threshold", type=float, default=0.7, help="every eval's async g")
+    ap.add_argument("--aggregate", default="weighted_average", help="every eval's aggregate")
     ap.add_argument("--work", type=Path, default=ROOT / "benchmarks" / "out" / "starter")
     ap.add_argument("--name", default="learning_starter", help="results/<name>.json and .png")
     ap.add_argument("--label", default="", help="the plot's name for the base (default: --base)")
