@@ -199,7 +199,12 @@ def run_one(
     speed = backend.speed_status()
     print(f"  {name}: loaded in {load_s:.1f} s, serving {speed}", flush=True)
     on_images = feed.show if feed is not None and args.ui_view == "shared" else None
-    runtime = TimedRuntime(env.model, backend, AsyncConfig(threshold=args.g), on_images=on_images)
+    runtime = TimedRuntime(
+        env.model,
+        backend,
+        AsyncConfig(threshold=args.g, aggregate=args.aggregate),
+        on_images=on_images,
+    )
     active[:] = [runtime]  # the feed's `running()`, as Playground wires it
     h = backend.chunk_size
 
@@ -327,6 +332,11 @@ def main() -> None:
     )
     ap.add_argument("--seconds", type=float, default=60.0, help="wall time per instruction [s]")
     ap.add_argument("--g", type=float, default=0.7, help="request threshold g (queue / H <= g)")
+    ap.add_argument(
+        "--aggregate",
+        default="weighted_average",
+        help="how an arriving chunk merges with the queue's overlap (the Async panel's choice)",
+    )
     ap.add_argument("--repeats", type=int, default=1, help="runs per preset, alternating")
     ap.add_argument("--instruction", default="put the red cube in the bin")
     ap.add_argument("--seed", type=int, default=0, help="scene seed of every run")
@@ -347,7 +357,7 @@ def main() -> None:
     if args.seconds <= 0 or args.repeats < 1:
         ap.error("need --seconds > 0 and --repeats >= 1")
     try:
-        AsyncConfig(threshold=args.g)
+        AsyncConfig(threshold=args.g, aggregate=args.aggregate)
         parse_instruction(args.instruction)  # one the scene's tasks can act on
     except ValueError as e:
         ap.error(str(e))
@@ -404,7 +414,7 @@ def main() -> None:
     print(
         f"\nmachine: {os.cpu_count()} cpus, torch {torch.get_num_threads()} threads, load avg "
         f"{load_at_start[0]:.1f} -> {os.getloadavg()[0]:.1f}; {args.size} SmolVLA, H = {h}, "
-        f"g = {args.g}, {args.seconds:g} s x {args.repeats}, '{args.instruction}'"
+        f"g = {args.g} {args.aggregate}, {args.seconds:g} s x {args.repeats}, '{args.instruction}'"
     )
     print(
         f"queue stays full only if a chunk takes <= {limit_s:.2f} s (min(floor(gH), H/2) / 30 Hz)"
@@ -437,6 +447,7 @@ def main() -> None:
         "checkpoint": spec,
         "instruction": args.instruction,
         "g": args.g,
+        "aggregate": args.aggregate,
         "seconds": args.seconds,
         "repeats": args.repeats,
         "seed": args.seed,
