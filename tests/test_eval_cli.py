@@ -54,6 +54,7 @@ BAD = [
     (["--task", "sort", "--aggregate", "median"], "valid names: weighted_average"),
     (["--task", "sort", "--threshold", "1.5"], "--threshold G must be in [0, 1]"),
     (["--task", "sort", "--latency", "-0.1"], "--latency must be >= 0"),
+    (["--task", "sort", "--threads", "-1"], "--threads must be >= 0"),
     (["--task", "sort", "--policy", "/nonexistent/checkpoint"], "does not exist"),
     (["--task", "sort", "--instruction", "dance a jig"], "I can: put one cube"),
     (["--task", "sort", "--instruction", "put the red cube in the bin"], "but --task is sort"),

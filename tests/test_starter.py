@@ -54,3 +54,4 @@ def test_eval_starter_puts_the_green_cube_in_the_bin(capsys: pytest.CaptureFixtu
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["successes"] >= 1, summary["per_episode"]
     assert summary["grounding"]["wrong"] == 0
+    assert summary["torch_threads"] == 1  # the count its figures were measured at

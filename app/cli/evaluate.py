@@ -50,6 +50,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="overlap aggregate function (default: the policy's card, else weighted_average)",
     )
     p.add_argument("--inference", default="fast", metavar="NAME", help=INFERENCE_HELP)
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch threads (default 1: outcomes depend on the count, and one is what the "
+        "README's figures were measured at; 0: one per core)",
+    )
     p.set_defaults(func=run)
 
 
@@ -62,6 +69,8 @@ def _check_args(args: argparse.Namespace) -> Any:
         raise CliError(f"--threshold G must be in [0, 1] (0 = synchronous), got {args.threshold}")
     if not (args.latency >= 0.0 and math.isfinite(args.latency)):
         raise CliError(f"--latency must be >= 0 seconds, got {args.latency}")
+    if args.threads < 0:
+        raise CliError(f"--threads must be >= 0 (0: one per core), got {args.threads}")
     if args.aggregate is not None:
         try:
             get_aggregate(args.aggregate)
@@ -113,6 +122,13 @@ def _video_path(directory: Path, seed: int) -> Path:
 
 def run(args: argparse.Namespace) -> int:
     task = _check_args(args)
+    from policy.runtime.threads import torch_threads
+
+    with torch_threads(args.threads) as args.threads:
+        return _run(args, task)
+
+
+def _run(args: argparse.Namespace, task: Any) -> int:
     from tqdm import tqdm
 
     from app.runtime.policies import load_policy
@@ -216,6 +232,7 @@ def _summary(args: argparse.Namespace, task: Any, results: list, videos: list) -
         "threshold": args.threshold,
         "aggregate": args.aggregate,
         "async_from": args.async_from,
+        "torch_threads": args.threads,
         "successes": len(ok),
         "success_rate": len(ok) / len(results),
         "mean_time_to_success_s": _finite(float(np.mean(ok))) if ok else None,
@@ -247,7 +264,8 @@ def _print_table(s: dict[str, Any]) -> None:
     src = s["async_from"]
     print(f"{s['task']} | policy {s['policy']} | {s['instruction']!r} | "
           f"latency {s['latency_s']:g} s, {mode} ({src['threshold']}), {s['aggregate']} "
-          f"({src['aggregate']})")  # fmt: skip
+          f"({src['aggregate']}), torch on {s['torch_threads']} thread"
+          f"{'s' if s['torch_threads'] != 1 else ''}")  # fmt: skip
     print(f"{'seed':>6} {'success':>7} {'time [s]':>8} {'actions':>7} {'idle':>5} "
           f"{'chunks':>6} {'errors':>6} {'lifted':>6}")  # fmt: skip
     for e in s["per_episode"]:
