@@ -5,11 +5,17 @@ Every episode is `smolvla-playground eval --inference stock` (sim time, step-loc
 depends on the seed and the settings only), in a subprocess, cached as
 `WORK/<g>_<aggregate>_<colour>_s<seed>_n<n>.json` (the eval's JSON line), so a run resumes.
 Held-out layouts: 6000-6049 (red 6000-6016, green 6017-6033, blue 6034-6049, never in the
-starter's demos) and, with `--set both`, 5000-5009 of each colour too. The paired comparison
-counts the layouts only one of two settings solves and gives the two-sided sign-test p.
+starter's demos) and, with `--set both`, 5000-5009 of each colour too; `--set fresh` scores
+7000-7049 instead (split by colour as 6000-6049), layouts no setting was chosen on. The
+paired comparison counts the layouts only one of two settings solves and gives the two-sided
+sign-test p.
+`--latency S` adds S seconds of step-locked compute latency to every chunk (`eval --latency`:
+the sim advances while a chunk is pending, as in the app; cache `..._lat<S>.json`).
 
     .venv/bin/python benchmarks/starter_settings.py --policy starter \\
         --settings 0.9:weighted_average 0.9:latest_only 0.9:conservative --set both --jobs 2
+    .venv/bin/python benchmarks/starter_settings.py --settings 0.9:weighted_average \
+        0.9:latest_only 0.7:latest_only --latency 0.2 --name starter_settings_latency
 
 Prints a table; writes `results/<name>.json`.
 """
@@ -33,16 +39,21 @@ CLI = [sys.executable, "-m", "app.cli.main"]
 SETS = {
     "h50": (("red", 6000, 17), ("green", 6017, 17), ("blue", 6034, 16)),
     "hb": (("red", 5000, 10), ("green", 5000, 10), ("blue", 5000, 10)),
+    "hc": (("red", 7000, 17), ("green", 7017, 17), ("blue", 7034, 16)),
 }
+#: `--set` name -> the sets it scores
+CHOICES = {"h50": ("h50",), "both": ("h50", "hb"), "fresh": ("hc",)}
 
 
 def evaluate(args: argparse.Namespace, g: float, agg: str, colour: str, seed: int, n: int) -> dict:
     """The eval JSON of one colour's layouts at (g, agg), from the cache or run now."""
-    cache = args.work / f"{g:g}_{agg}_{colour}_s{seed}_n{n}.json"
+    lat = f"_lat{args.latency:g}" if args.latency else ""
+    cache = args.work / f"{g:g}_{agg}_{colour}_s{seed}_n{n}{lat}.json"
     if not cache.is_file():
         cmd = [*CLI, "eval", "--policy", args.policy, "--task", f"pick_place({colour})",
                "--seed", str(seed), "--episodes", str(n), "--inference", "stock",
-               "--threshold", f"{g:g}", "--aggregate", agg, "--json"]  # fmt: skip
+               "--threshold", f"{g:g}", "--aggregate", agg, "--latency", f"{args.latency:g}",
+               "--json"]  # fmt: skip
         out = subprocess.run(cmd, cwd=ROOT, check=True, capture_output=True, text=True).stdout
         cache.parent.mkdir(parents=True, exist_ok=True)
         cache.write_text(out.strip().splitlines()[-1])
@@ -65,16 +76,25 @@ def main() -> None:
         "--settings", nargs="+", required=True, metavar="G:AGGREGATE",
         help="settings to compare; the first is the baseline of the paired comparison",
     )  # fmt: skip
-    ap.add_argument("--set", choices=("h50", "both"), default="h50", help="held-out layouts")
+    ap.add_argument(
+        "--set", choices=tuple(CHOICES), default="h50",
+        help="held-out layouts: h50, both (h50 and hb) or fresh (hc: to confirm settings chosen "
+        "on the others)",
+    )  # fmt: skip
     ap.add_argument("--work", type=Path, default=ROOT / "benchmarks" / "out" / "settings")
     ap.add_argument("--name", default="starter_settings", help="results/<name>.json")
     ap.add_argument("--jobs", type=int, default=1, help="evals run at once (one core each)")
+    ap.add_argument(
+        "--latency", type=float, default=0.0,
+        help="step-locked compute latency of every chunk [s] (eval --latency; the app's on one "
+        "core is about 0.2)",
+    )  # fmt: skip
     args = ap.parse_args()
     settings = []
     for text in args.settings:
         g, _, agg = text.partition(":")
         settings.append((float(g), agg or "weighted_average"))
-    sets = ("h50", "hb") if args.set == "both" else ("h50",)
+    sets = CHOICES[args.set]
     runs = [(g, agg, *part) for g, agg in settings for name in sets for part in SETS[name]]
     result: dict[tuple, dict] = {}
     with ThreadPoolExecutor(args.jobs) as pool:
@@ -106,8 +126,8 @@ def main() -> None:
         b_only = sum(base["outcome"][k] and not r["outcome"][k] for k in base["outcome"])
         r["paired_vs_first"] = {"only_this": a_only, "only_first": b_only,
                                 "sign_test_p": round(sign_test(a_only, b_only), 4)}  # fmt: skip
-    print(f"{args.policy}, eval --inference stock, paired against g {base['threshold']:g} "
-          f"{base['aggregate']}")  # fmt: skip
+    print(f"{args.policy}, eval --inference stock, {args.latency:g} s latency, paired against "
+          f"g {base['threshold']:g} {base['aggregate']}")  # fmt: skip
     print("| g | aggregate | " + " | ".join(sets) + " | all | lifted: instructed / all "
           "| solved only here / only by the first | sign test p |")  # fmt: skip
     print("|---|---|" + "---|" * len(sets) + "---|---|---|---|")
@@ -118,7 +138,9 @@ def main() -> None:
               f"{r['successes']}/{r['episodes']} | {r['lifted_instructed']} / {r['lifted']} | "
               f"{p['only_this']} / {p['only_first']} | {p['sign_test_p']:g} |")  # fmt: skip
     RESULTS.mkdir(parents=True, exist_ok=True)
-    out = {"policy": args.policy, "scored_by": "eval --inference stock, no added latency",
+    scored = f"eval --inference stock --latency {args.latency:g}" if args.latency else (
+        "eval --inference stock, no added latency")  # fmt: skip
+    out = {"policy": args.policy, "scored_by": scored, "latency_s": args.latency,
            "sets": {s: SETS[s] for s in sets}, "rows": rows}  # fmt: skip
     (RESULTS / f"{args.name}.json").write_text(json.dumps(out, indent=1))
 
