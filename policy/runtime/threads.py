@@ -5,8 +5,9 @@ across its intra-op threads, the order of those sums follows the thread count, a
 order sends the arm a hair elsewhere, which a few hundred ticks later can be a grasp made or
 missed. The shipped starter on green layouts 5000 and 5001 at its card's settings succeeds in
 both on one thread and fails in both on two. `smolvla-playground eval` therefore pins the
-process to one thread by default (`--threads`), the count every figure in benchmarks/README.md
-was measured at, so that a figure reproduces on a machine with another number of cores.
+process to one thread by default (`--threads`), the count the learning figures in
+benchmarks/README.md were measured at, so that a figure reproduces on a machine with another
+number of cores.
 """
 
 from __future__ import annotations
