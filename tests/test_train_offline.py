@@ -69,10 +69,11 @@ def test_tiny_policy_predicts_a_chunk(vlm_dir: Path, tmp_path: Path) -> None:
 
 
 def test_unknown_size_lists_the_valid_ones(tmp_path: Path) -> None:
-    with pytest.raises(ValueError, match=r"\['full', 'small', 'tiny'\]"):
+    with pytest.raises(ValueError, match=r"\['full', 'small', 'small-256', 'tiny'\]"):
         build_smolvlm_dir("huge", tmp_path)
     assert SIZES["full"].image_seq_len == 64 and SIZES["tiny"].image_seq_len == 4
-    assert SIZES["small"].image_seq_len == 64  # SmolVLA's 64 visual tokens a camera
+    # SmolVLA's 64 visual tokens a camera
+    assert SIZES["small"].image_seq_len == SIZES["small-256"].image_seq_len == 64
 
 
 def test_small_from_scratch_trains_its_whole_backbone(tmp_path: Path) -> None:

@@ -173,3 +173,38 @@ def test_the_base_loads_offline_and_predicts_a_chunk_in_joint_units(pretrained: 
     lim = so100_limits()
     assert chunk.shape == (50, 6) and np.isfinite(chunk).all()
     assert ((chunk >= lim[:, 0] - 1e-3) & (chunk <= lim[:, 1] + 1e-3)).all()
+
+
+def test_a_small_256_base_sees_the_renders_at_full_size_and_loads(
+    pretrained: Path, tmp_path: Path
+) -> None:
+    """`--size small-256`: the same 64 tokens from 256 px images in 16 px patches; scored per
+    camera; its base names its own SmolVLM and predicts in joint units."""
+    import shutil
+
+    from policy.smolvla.backend import load_policy_spec
+
+    out = tmp_path / "p256"
+    out.mkdir()
+    shutil.copy(pretrained / "views.npz", out / "views.npz")  # the same renders, not redone
+    args = ["pretrain", "--out", str(out), "--steps", "5", "--ground-steps", "0", "--workers", "1"]
+    assert main([*args, "--size", "small-256"]) == 0
+    summary = json.loads((out / "pretrain.json").read_text())
+    assert summary["size"] == "small-256"
+    for cam in ("top", "wrist"):
+        assert 0.0 <= summary[f"{cam}_median_angle_error_deg"] <= 45.0
+    config = json.loads((out / "pretrained_model" / "config.json").read_text())
+    assert config["resize_imgs_with_padding"] == [256, 256]
+    assert Path(config["vlm_model_name"]).name.startswith("smolvlm-small-256-")
+    env = TabletopEnv()
+    env.reset(2)
+    policy = load_policy_spec(str(out / "pretrained_model"), env.model, fast=None)
+    renderer = CameraRenderer(env.model)
+    try:
+        images = renderer.render(env.data.qpos.copy(), CAMERAS)
+    finally:
+        renderer.close()
+    from policy.types import Observation
+
+    chunk = policy.infer(Observation(0, env.joints(), "put the red cube in the bin", images))
+    assert chunk.actions.shape == (50, 6) and np.isfinite(chunk.actions).all()

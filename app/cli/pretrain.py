@@ -13,6 +13,9 @@ are and which one an instruction names (`policy.train.pretrain`), for `finetune 
    instruction's tokens, where the cube it names is in both cameras; scored on the same
    held-out episodes.
 4. `OUT/pretrained_model`: that SmolVLA (a random action expert), for `finetune --policy`.
+
+`--size small-256` builds the same backbone on the renders at full resolution (256 px in
+16 px patches instead of 128 px in 8 px: the same 64 tokens a camera).
 """
 
 from __future__ import annotations
@@ -35,6 +38,8 @@ from app.errors import CliError
 
 #: The tasks the renders cycle through (episode i runs TASKS[i % 4]).
 TASKS = ("pick_place(red)", "pick_place(green)", "pick_place(blue)", "stack(red,blue)")
+#: The backbones `pretrain` builds (`policy.smolvla.offline.SIZES`).
+PRETRAIN_SIZES = ("small", "small-256")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -53,6 +58,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         type=int,
         default=3000,
         help="language grounding steps of the VLM layers (batch 32; 0: none)",
+    )
+    p.add_argument(
+        "--size",
+        default="small",
+        choices=PRETRAIN_SIZES,
+        help="backbone: small (128 px images, 8 px patches) or small-256 (the 256 px renders "
+        "in 16 px patches; the same 64 tokens a camera)",
     )
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="render processes")
     p.add_argument("--json", action="store_true", help="print a JSON summary as the last line")
@@ -145,6 +157,7 @@ def run(args: argparse.Namespace) -> int:
     from policy.smolvla.offline import save_pretrained_model
     from policy.train.pretrain.grounding import Grounder
     from policy.train.pretrain.vision import CubeViews, localise, make_base, pretrain
+    from scenes.tabletop import CAMERAS
 
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
@@ -157,8 +170,21 @@ def run(args: argparse.Namespace) -> int:
     render_s = time.perf_counter() - t0
     torch.set_num_threads(max(1, args.workers))
     with _bar(args.steps, "pretrain vision") as on_step:
-        finder = pretrain(train, steps=args.steps, on_step=on_step)
+        finder = pretrain(train, steps=args.steps, on_step=on_step, size=args.size)
     score = localise(finder, held)
+    per_camera = {
+        cam: localise(finder, held.camera(i, len(CAMERAS))) for i, cam in enumerate(CAMERAS)
+    }
+    print(
+        f"held-out views: the cube's token right in {score.visible_accuracy:.0%} of visible "
+        f"cubes (median error {score.median_error_px:.1f} px of 256; angle of its faces "
+        f"{score.median_angle_error_deg:.1f} deg off, 22.5 is a guess)"
+    )
+    print(
+        "angle error by camera: "
+        + ", ".join(f"{c} {s.median_angle_error_deg:.1f} deg" for c, s in per_camera.items())
+    )
+    sys.stdout.flush()  # before the grounding's minutes
     # grounded, the VLM stays frozen in finetune (the action expert learns to read it): 11/30
     # held-out against 5/30 with the VLM trained too (benchmarks/README.md, sixth session)
     policy, pre, post = make_base(finder, train_expert_only=args.ground_steps > 0)
@@ -175,23 +201,24 @@ def run(args: argparse.Namespace) -> int:
         }
     base = save_pretrained_model(out / "pretrained_model", policy, pre, post)
     summary = {
+        "size": args.size,
         "views": len(views),
         "held_out_views": len(held),
         "cell_accuracy": round(score.cell_accuracy, 4),
         "visible_accuracy": round(score.visible_accuracy, 4),
         "median_error_px": round(score.median_error_px, 2),
         "median_angle_error_deg": _rounded(score.median_angle_error_deg),
+        **{
+            f"{cam}_{key}": _rounded(getattr(s, key))
+            for cam, s in per_camera.items()
+            for key in ("visible_accuracy", "median_error_px", "median_angle_error_deg")
+        },
         **grounding,
         "render_s": round(render_s, 1),
         "wall_s": round(time.perf_counter() - t0, 1),
         "base": str(base),
     }
     (out / "pretrain.json").write_text(json.dumps(summary, indent=2))
-    print(
-        f"held-out views: the cube's token right in {score.visible_accuracy:.0%} of visible "
-        f"cubes (median error {score.median_error_px:.1f} px of 256; angle of its faces "
-        f"{score.median_angle_error_deg:.1f} deg off, 22.5 is a guess)"
-    )
     if grounding:
         print(
             f"held-out views, a random instruction: the named cube is the one its tokens point "

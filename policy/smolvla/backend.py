@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import logging
 import os
-import re
 import shutil
 import threading
 import time
@@ -58,6 +57,7 @@ from policy.smolvla.offline import (
     DEFAULT_CACHE,
     build_random_pretrained,
     build_smolvlm_dir,
+    built_size,
 )
 from policy.types import ActionChunk, Observation, Policy
 from scenes.so100 import so100_limits
@@ -66,7 +66,6 @@ log = logging.getLogger(__name__)
 
 NOISE_SEED: Final = 0  # of the flow-matching noise after each reset()
 
-_BUILT_VLM: Final = re.compile(r"smolvlm-(tiny|small|full)-v(\d+)")
 DEFAULT_FAST: Final = "fast"  # the fast-path preset a CPU backend switches to (None: stock)
 
 
@@ -82,11 +81,11 @@ def ensure_vlm_dir(name: str) -> None:
     p = Path(name)
     if not p.is_absolute() or p.exists():
         return
-    m = _BUILT_VLM.fullmatch(p.name)
-    if m is None or int(m.group(2)) != BUILD_VERSION:
+    built = built_size(p)
+    if built is None or built[1] != BUILD_VERSION:
         raise CheckpointError(f"the checkpoint's VLM directory {p} is missing")
-    log.info("rebuilding the %s SmolVLM dir at %s", m.group(1), p)
-    build_smolvlm_dir(m.group(1), p.parent)
+    log.info("rebuilding the %s SmolVLM dir at %s", built[0], p)
+    build_smolvlm_dir(built[0], p.parent)
 
 
 def _resolve_spec(spec: str | Path) -> Path:

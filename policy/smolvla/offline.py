@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -110,6 +111,8 @@ class VLMShape:
 SIZES: Final = {
     "tiny": VLMShape(64, 4, 4, 2, 16, 128, 512, 32, 2, 2, 64, 64, 16, 2, 512),
     "small": VLMShape(64, 4, 4, 2, 16, 128, 512, 64, 2, 4, 128, 128, 8, 2, 512),
+    # small's shapes on the renders at full resolution: 256 px in 16 px patches (same tokens)
+    "small-256": VLMShape(64, 4, 4, 2, 16, 128, 512, 64, 2, 4, 128, 256, 16, 2, 512),
     # SmolVLM2-500M-Video-Instruct
     "full": VLMShape(960, 32, 15, 5, 64, 2560, 49280, 768, 12, 12, 3072, 512, 16, 4, 512),
 }
@@ -117,8 +120,16 @@ SIZES: Final = {
 POLICY_SETTINGS: Final[dict[str, dict[str, Any]]] = {
     "tiny": {"num_vlm_layers": 4, "chunk_size": 50, "n_action_steps": 50, "num_steps": 4},
     "small": {"num_vlm_layers": 4, "chunk_size": 50, "n_action_steps": 50, "num_steps": 10},
+    "small-256": {"num_vlm_layers": 4, "chunk_size": 50, "n_action_steps": 50, "num_steps": 10},
     "full": {"num_vlm_layers": 16, "chunk_size": 50, "n_action_steps": 50, "num_steps": 10},
 }
+
+
+def built_size(vlm_dir: str | Path) -> tuple[str, int] | None:
+    """(size, build version) of a SmolVLM directory `build_smolvlm_dir` names, from its name
+    (`smolvlm-<size>-v<version>`); None for any other directory (e.g. a hub model's)."""
+    m = re.fullmatch(rf"smolvlm-({'|'.join(map(re.escape, SIZES))})-v(\d+)", Path(vlm_dir).name)
+    return None if m is None else (m.group(1), int(m.group(2)))
 
 
 def _unknown_size(size: str) -> ValueError:

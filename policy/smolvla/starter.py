@@ -1,4 +1,4 @@
-"""The starter policy: a `small` SmolVLA trained by this project, shipped with it (about 2 MB).
+"""The starter policy: a small SmolVLA trained by this project, shipped with it (about 2 MB).
 
 Trained offline on this kind of CPU by `benchmarks/learning_starter.py` (scripted-expert demos
 of `pick_place` in every colour, a vision encoder pretrained on labelled sim renders by
@@ -19,10 +19,9 @@ from pathlib import Path
 from typing import Final
 
 from policy.smolvla.checkpoint import CheckpointError
-from policy.smolvla.offline import DEFAULT_CACHE, build_smolvlm_dir
+from policy.smolvla.offline import DEFAULT_CACHE, build_smolvlm_dir, built_size
 
 MODEL_DIR: Final = Path(__file__).with_name("starter_model")  # a lerobot `pretrained_model`
-SIZE: Final = "small"
 
 
 def _digest(directory: Path) -> str:
@@ -41,11 +40,16 @@ def starter_checkpoint(cache_dir: str | Path | None = None) -> Path:
     out = base / f"smolvla-starter-{_digest(MODEL_DIR)}"
     if (out / "model.safetensors").is_file():
         return out
-    vlm = build_smolvlm_dir(SIZE, base)
+    config = json.loads((MODEL_DIR / "config.json").read_text())
+    built = built_size(str(config.get("vlm_model_name", "")))
+    if built is None:
+        raise CheckpointError(
+            f"the starter's config names no SmolVLM this project builds: "
+            f"{config.get('vlm_model_name')!r}"
+        )
+    config["vlm_model_name"] = str(build_smolvlm_dir(built[0], base))
     tmp = base / f"{out.name}.tmp{os.getpid()}"
     shutil.copytree(MODEL_DIR, tmp, dirs_exist_ok=True)
-    config = json.loads((tmp / "config.json").read_text())
-    config["vlm_model_name"] = str(vlm)
     (tmp / "config.json").write_text(json.dumps(config, indent=4))
     if out.exists():  # another process finished first
         shutil.rmtree(tmp)

@@ -35,7 +35,7 @@ from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TO
 from torch import nn
 
 from policy.features import CAMERAS, image_key
-from policy.train.pretrain.vision import CubeViews, preprocess, warmup_cosine
+from policy.train.pretrain.vision import CubeViews, resize, warmup_cosine
 from scenes.tabletop import CUBE_COLORS
 from scenes.tasks import PickPlace, Stack
 
@@ -99,8 +99,9 @@ def embed_images(policy: SmolVLAPolicy, images: np.ndarray, batch: int = 128) ->
     """uint8 (N, H, W, 3) -> (N, 64, width): SmolVLA's `embed_image` (vision encoder and
     connector, both frozen while grounding), computed once for all renders."""
     vlm = policy.model.vlm_with_expert
+    px = policy.config.resize_imgs_with_padding[0]
     parts = [
-        vlm.embed_image(preprocess(images[i : i + batch])) for i in range(0, len(images), batch)
+        vlm.embed_image(resize(images[i : i + batch], px)) for i in range(0, len(images), batch)
     ]
     return torch.cat(parts)
 

@@ -82,6 +82,10 @@ class CubeViews:
         angle = None if self.angle is None else self.angle[sl]
         return CubeViews(self.images[sl], self.uv[sl], self.visible[sl], angle)
 
+    def camera(self, index: int, cameras: int = 2) -> CubeViews:
+        """The views of camera `index` when `cameras` cameras alternate (0 top, 1 wrist)."""
+        return self._take(slice(index, None, cameras))
+
     def split(self, held_out: float, align: int = 2) -> tuple[CubeViews, CubeViews]:
         """(first 1 - held_out, last held_out) of the views, in order; the cut falls on a
         multiple of `align` (2: a tick's top and wrist views stay together)."""
@@ -104,11 +108,15 @@ def grid_side(size: str = SIZE) -> int:
     return int(math.isqrt(SIZES[size].image_seq_len))
 
 
-def preprocess(images: np.ndarray, size: str = SIZE) -> torch.Tensor:
-    """uint8 (B, H, W, 3) -> float (B, 3, S, S) in [-1, 1], as SmolVLA feeds its encoder."""
-    s = SIZES[size].image_size
+def resize(images: np.ndarray, px: int) -> torch.Tensor:
+    """uint8 (B, H, W, 3) -> float (B, 3, px, px) in [-1, 1], as SmolVLA feeds its encoder."""
     x = torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).float() / 255.0
-    return resize_with_pad(x, s, s, pad_value=0) * 2.0 - 1.0
+    return resize_with_pad(x, px, px, pad_value=0) * 2.0 - 1.0
+
+
+def preprocess(images: np.ndarray, size: str = SIZE) -> torch.Tensor:
+    """`resize` to the image size of backbone `size`."""
+    return resize(images, SIZES[size].image_size)
 
 
 def targets(views: CubeViews, grid: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -153,6 +161,7 @@ class CubeFinder(nn.Module):
 
     def __init__(self, colors: int, size: str = SIZE, cache_dir: Path | None = None) -> None:
         super().__init__()
+        self.size = size
         vlm = SmolVLMForConditionalGeneration(
             AutoConfig.from_pretrained(build_smolvlm_dir(size, cache_dir))
         )
@@ -223,12 +232,13 @@ class Localisation:
 def localise(finder: CubeFinder, views: CubeViews, batch: int = 64) -> Localisation:
     """Predicted against true cube centres on `views`."""
     finder.eval()
-    grid = grid_side()
+    grid = grid_side(finder.size)
     cell, _ = targets(views, grid)
     t = grid * grid
     cells, uvs, turns = [], [], []
     for i in range(0, len(views), batch):
-        logits, per_token, _, per_token_turn = finder(preprocess(views.images[i : i + batch]))
+        pixels = preprocess(views.images[i : i + batch], finder.size)
+        logits, per_token, _, per_token_turn = finder(pixels)
         best = logits.argmax(-1)  # (B, C)
         idx = best.clamp(max=t - 1)[..., None, None].expand(-1, -1, 1, 2)
         cells.append(best.numpy())
@@ -270,21 +280,23 @@ def pretrain(
     seed: int = 0,
     cache_dir: Path | None = None,
     on_step: Callable[[int, float], None] | None = None,
+    size: str = SIZE,
 ) -> CubeFinder:
-    """Train a `CubeFinder` on `views` (AdamW, cosine decay after a 5% warm-up); `on_step(step,
-    loss)` after each step. Images are resized once, up front."""
+    """Train a `CubeFinder` of backbone `size` on `views` (AdamW, cosine decay after a 5%
+    warm-up); `on_step(step, loss)` after each step. Images are resized per batch (all of them
+    as float at 256 px would take 9 GB)."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    finder = CubeFinder(views.uv.shape[1], cache_dir=cache_dir)
-    pixels = torch.cat([preprocess(views.images[i : i + 256]) for i in range(0, len(views), 256)])
-    cell, where = targets(views, grid_side())
+    finder = CubeFinder(views.uv.shape[1], size, cache_dir=cache_dir)
+    cell, where = targets(views, grid_side(size))
     turn, known = angle_targets(views)
     opt = torch.optim.AdamW(finder.parameters(), lr=lr, weight_decay=1e-4)
     sched = warmup_cosine(opt, steps)
     finder.train()
     for step in range(steps):
         idx = torch.from_numpy(rng.integers(0, len(views), batch_size))
-        loss = _loss(finder, pixels[idx], cell[idx], where[idx], turn[idx], known[idx])
+        pixels = preprocess(views.images[idx.numpy()], size)
+        loss = _loss(finder, pixels, cell[idx], where[idx], turn[idx], known[idx])
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -303,13 +315,13 @@ def make_base(
     cache_dir: Path | None = None,
     seed: int = 0,
 ) -> tuple[SmolVLAPolicy, PolicyProcessorPipeline, PolicyProcessorPipeline]:
-    """A `small` SmolVLA (policy, preprocessor, postprocessor): random weights except the
-    vision encoder and connector, which come from `finder`. The vision encoder is frozen;
+    """A SmolVLA of `finder`'s size (policy, preprocessor, postprocessor): random weights
+    except the vision encoder and connector, which come from `finder`. The vision encoder is frozen;
     `finetune --policy` trains the action expert at `lr`, and the VLM layers too unless
     `train_expert_only`."""
     config = make_smolvla_config(
-        build_smolvlm_dir(SIZE, cache_dir),
-        SIZE,
+        build_smolvlm_dir(finder.size, cache_dir),
+        finder.size,
         freeze_vision_encoder=True,
         train_expert_only=train_expert_only,
         optimizer_lr=lr,
@@ -336,6 +348,7 @@ __all__ = [
     "preprocess",
     "pretrain",
     "quarter_turn_error",
+    "resize",
     "targets",
     "warmup_cosine",
     "write_base",
