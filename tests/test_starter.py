@@ -7,15 +7,12 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from app.cli.main import main
 from policy.smolvla.starter import MODEL_DIR, starter_checkpoint
 from scenes.env import TabletopEnv
-from scenes.render import CameraRenderer
-from scenes.so100 import so100_limits
-from scenes.tabletop import CAMERAS
+from tests.support.first_chunk import first_chunk
 
 
 def test_the_shipped_starter_is_small_and_complete() -> None:
@@ -27,7 +24,6 @@ def test_the_shipped_starter_is_small_and_complete() -> None:
 
 def test_the_starter_loads_offline_and_predicts_a_chunk_in_joint_units(tmp_path: Path) -> None:
     from policy.smolvla.backend import load_policy_spec
-    from policy.types import Observation
 
     ckpt = starter_checkpoint(tmp_path)
     config = json.loads((ckpt / "config.json").read_text())
@@ -35,15 +31,7 @@ def test_the_starter_loads_offline_and_predicts_a_chunk_in_joint_units(tmp_path:
     env = TabletopEnv()
     env.reset(5000)
     policy = load_policy_spec("starter", env.model, cache_dir=tmp_path, fast=None)
-    renderer = CameraRenderer(env.model)
-    try:
-        images = renderer.render(env.data.qpos.copy(), CAMERAS)
-    finally:
-        renderer.close()
-    chunk = policy.infer(Observation(0, env.joints(), "put the blue cube in the bin", images))
-    lim = so100_limits()
-    assert chunk.actions.shape == (50, 6) and np.isfinite(chunk.actions).all()
-    assert ((chunk.actions >= lim[:, 0] - 1e-3) & (chunk.actions <= lim[:, 1] + 1e-3)).all()
+    assert first_chunk(policy, env, "put the blue cube in the bin").shape == (50, 6)
 
 
 @pytest.mark.slow

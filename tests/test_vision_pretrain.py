@@ -24,6 +24,7 @@ from scenes.camera import image_angle, project
 from scenes.env import TabletopEnv
 from scenes.render import CameraRenderer
 from scenes.tabletop import CAMERAS, CUBE_COLORS
+from tests.support.first_chunk import first_chunk
 
 #: Cube centres [m] clear of the arm in its home pose, seen by both cameras.
 CLEAR = {"red": (0.26, -0.07), "green": (0.27, 0.0), "blue": (0.25, 0.07)}
@@ -157,22 +158,11 @@ def test_pretrain_writes_a_base_with_its_encoder_frozen_and_its_language_grounde
 
 def test_the_base_loads_offline_and_predicts_a_chunk_in_joint_units(pretrained: Path) -> None:
     from policy.smolvla.backend import load_policy_spec
-    from policy.types import Observation
-    from scenes.so100 import so100_limits
 
     env = TabletopEnv()
     env.reset(1)
     policy = load_policy_spec(str(pretrained / "pretrained_model"), env.model, fast=None)
-    renderer = CameraRenderer(env.model)
-    try:
-        images = renderer.render(env.data.qpos.copy(), CAMERAS)
-    finally:
-        renderer.close()
-    obs = Observation(0, env.joints(), "put the red cube in the bin", images)
-    chunk = policy.infer(obs).actions
-    lim = so100_limits()
-    assert chunk.shape == (50, 6) and np.isfinite(chunk).all()
-    assert ((chunk >= lim[:, 0] - 1e-3) & (chunk <= lim[:, 1] + 1e-3)).all()
+    assert first_chunk(policy, env, "put the red cube in the bin").shape == (50, 6)
 
 
 def test_a_small_256_base_sees_the_renders_at_full_size_and_loads(
@@ -199,12 +189,4 @@ def test_a_small_256_base_sees_the_renders_at_full_size_and_loads(
     env = TabletopEnv()
     env.reset(2)
     policy = load_policy_spec(str(out / "pretrained_model"), env.model, fast=None)
-    renderer = CameraRenderer(env.model)
-    try:
-        images = renderer.render(env.data.qpos.copy(), CAMERAS)
-    finally:
-        renderer.close()
-    from policy.types import Observation
-
-    chunk = policy.infer(Observation(0, env.joints(), "put the red cube in the bin", images))
-    assert chunk.actions.shape == (50, 6) and np.isfinite(chunk.actions).all()
+    assert first_chunk(policy, env, "put the red cube in the bin").shape == (50, 6)
