@@ -19,7 +19,8 @@ Every step is the CLI a user runs, in a subprocess, skipped when its output exis
   the settings below are not the defaults), every arm at the same async settings
   (`--threshold`, `--aggregate`, passed to each eval: a policy whose card names settings, like
   the starter and what is finetuned from it, would otherwise be scored at its card's, and
-  `small` from scratch at the defaults).
+  `small` from scratch at the defaults); `--noise-scale S` likewise passes one flow-matching
+  noise scale to every eval (left out: each policy's card's, else 1).
 
 Prints a table and writes `results/<name>.json` and `<name>.png` (success against new demos).
 
@@ -63,10 +64,11 @@ def train(arm: str, n: int, demos: Path, args: argparse.Namespace, log: Path) ->
 
 
 def settings_tag(args: argparse.Namespace) -> str:
-    """The eval cache's suffix for non-default async settings ("" at 0.7 weighted_average)."""
-    if (args.threshold, args.aggregate) == (0.7, "weighted_average"):
-        return ""
-    return f"_g{args.threshold:g}_{args.aggregate}"
+    """The eval cache's suffix for non-default settings ("" at 0.7 weighted_average, each
+    policy's own noise scale)."""
+    tag = "" if (args.threshold, args.aggregate) == (0.7, "weighted_average") else (
+        f"_g{args.threshold:g}_{args.aggregate}")  # fmt: skip
+    return tag if args.noise_scale is None else f"{tag}_noise{args.noise_scale:g}"
 
 
 def evaluate(arm: str, n: int, policy: str, args: argparse.Namespace, log: Path) -> dict:
@@ -76,10 +78,15 @@ def evaluate(arm: str, n: int, policy: str, args: argparse.Namespace, log: Path)
         out = run([*CLI, "eval", "--policy", policy, "--task", args.task, "--episodes",
                    str(args.held_out), "--seed", str(args.held_out_seed), "--inference",
                    "stock", "--threshold", f"{args.threshold:g}", "--aggregate",
-                   args.aggregate, "--json"], log)  # fmt: skip
+                   args.aggregate, *noise_flag(args), "--json"], log)  # fmt: skip
         cache.parent.mkdir(parents=True, exist_ok=True)
         cache.write_text(out)
     return json.loads(cache.read_text())
+
+
+def noise_flag(args: argparse.Namespace) -> list[str]:
+    """`eval`'s `--noise-scale` for `args.noise_scale`, or nothing (each policy's own)."""
+    return [] if args.noise_scale is None else ["--noise-scale", f"{args.noise_scale:g}"]
 
 
 def plot(rows: list[dict], path: Path, title: str) -> None:
@@ -121,6 +128,10 @@ def main() -> None:
     ap.add_argument("--held-out-seed", type=int, default=5000)
     ap.add_argument("--threshold", type=float, default=0.7, help="every eval's async g")
     ap.add_argument("--aggregate", default="weighted_average", help="every eval's aggregate")
+    ap.add_argument(
+        "--noise-scale", type=float, default=None,
+        help="every eval's flow-matching noise scale (default: each policy's card's, else 1)",
+    )  # fmt: skip
     ap.add_argument("--work", type=Path, default=ROOT / "benchmarks" / "out" / "fewshot")
     ap.add_argument("--name", default="learning_fewshot", help="results/<name>.json and .png")
     args = ap.parse_args()

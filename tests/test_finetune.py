@@ -163,15 +163,16 @@ def test_finetune_five_steps_and_the_checkpoint_loads(
 def test_a_finetune_passes_on_the_async_settings_its_base_names(
     dataset: Path, cache: Path, tmp_path: Path
 ) -> None:
-    """A base whose card names g and the aggregate (as the starter's does): the checkpoints
-    trained from it name them too, so `eval` and a hot swap run them as the base ran."""
+    """A base whose card names g, the aggregate and the noise scale (as the starter's does):
+    the checkpoints trained from it name them too, so `eval` and a hot swap run them as the
+    base ran."""
     from policy.runtime.controller import AsyncConfig
-    from policy.smolvla.checkpoint import read_async_settings, write_async_card
+    from policy.smolvla.checkpoint import read_async_settings, read_noise_scale, write_async_card
     from policy.smolvla.offline import build_random_pretrained
 
     base = build_random_pretrained(tmp_path / "base", "tiny", cache_dir=cache)
     settings = AsyncConfig(threshold=0.9, aggregate="latest_only")
-    write_async_card(base, settings, "a base with a card")
+    write_async_card(base, settings, "a base with a card", noise_scale=0.0)
     out = tmp_path / "run"
     request = _request((dataset,), out, cache, policy=str(base), steps=2, batch_size=1)
     job = FinetuneJob(request, lock_path=tmp_path / "lock")
@@ -180,6 +181,7 @@ def test_a_finetune_passes_on_the_async_settings_its_base_names(
     assert p.state == "done", f"{p.error}\n" + "\n".join(p.log_tail)
     saved = sorted(out.glob("checkpoints/[0-9]*/pretrained_model"))
     assert saved and all(read_async_settings(c) == settings for c in saved)
+    assert all(read_noise_scale(c) == 0.0 for c in saved)
     card = json.loads((p.checkpoint / "card.json").read_text())
     assert card["what"] == f"finetuned from {base}"
 

@@ -31,6 +31,7 @@ def test_the_starter_loads_offline_and_predicts_a_chunk_in_joint_units(tmp_path:
     env = TabletopEnv()
     env.reset(5000)
     policy = load_policy_spec("starter", env.model, cache_dir=tmp_path, fast=None)
+    assert policy.noise_scale == 0.0  # its card's: chunks from the noise's mean
     assert first_chunk(policy, env, "put the blue cube in the bin").shape == (50, 6)
 
 

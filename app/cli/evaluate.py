@@ -49,6 +49,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--aggregate",
         help="overlap aggregate function (default: the policy's card, else weighted_average)",
     )
+    p.add_argument(
+        "--noise-scale",
+        type=float,
+        metavar="S",
+        help="SmolVLA: scale of the flow-matching noise each chunk starts from, 0..1 (0: "
+        "deterministic chunks; default: the policy's card, else 1, lerobot's sampling)",
+    )
     p.add_argument("--inference", default="fast", metavar="NAME", help=INFERENCE_HELP)
     p.add_argument(
         "--threads",
@@ -71,6 +78,13 @@ def _check_args(args: argparse.Namespace) -> Any:
         raise CliError(f"--latency must be >= 0 seconds, got {args.latency}")
     if args.threads < 0:
         raise CliError(f"--threads must be >= 0 (0: one per core), got {args.threads}")
+    if args.noise_scale is not None:
+        from policy.smolvla.checkpoint import check_noise_scale
+
+        try:
+            check_noise_scale(args.noise_scale, "--noise-scale")
+        except ValueError as e:
+            raise CliError(str(e)) from None
     if args.aggregate is not None:
         try:
             get_aggregate(args.aggregate)
@@ -116,6 +130,24 @@ def _resolve_async(args: argparse.Namespace, policy: Any) -> None:
         args.aggregate = base.aggregate
 
 
+def _resolve_noise(args: argparse.Namespace, policy: Any) -> None:
+    """Set a SmolVLA policy's noise scale from `--noise-scale`, else keep its card's (or 1);
+    `args.noise_scale` / `args.noise_from` ("flag", "card", "default") say which. A policy
+    without flow-matching noise (the scripted expert) refuses the flag."""
+    card_scale = getattr(policy, "noise_scale", None)
+    if card_scale is None:
+        if args.noise_scale is not None:
+            raise CliError(f"--noise-scale applies to a SmolVLA policy, not {args.policy!r}")
+        args.noise_from = None
+        return
+    if args.noise_scale is None:
+        args.noise_scale = float(card_scale)
+        args.noise_from = "card" if getattr(policy, "noise_from_card", False) else "default"
+    else:
+        policy.noise_scale = args.noise_scale
+        args.noise_from = "flag"
+
+
 def _video_path(directory: Path, seed: int) -> Path:
     return directory / f"episode_seed{seed:04d}.mp4"
 
@@ -145,6 +177,7 @@ def _run(args: argparse.Namespace, task: Any) -> int:
         say=lambda text: print(text, file=sys.stderr, flush=True),
     )
     _resolve_async(args, policy)
+    _resolve_noise(args, policy)
     if args.video is not None:
         args.video.mkdir(parents=True, exist_ok=True)
     stride = CONTROL_HZ // args.video_fps
@@ -232,6 +265,8 @@ def _summary(args: argparse.Namespace, task: Any, results: list, videos: list) -
         "threshold": args.threshold,
         "aggregate": args.aggregate,
         "async_from": args.async_from,
+        "noise_scale": args.noise_scale,
+        "noise_from": args.noise_from,
         "torch_threads": args.threads,
         "successes": len(ok),
         "success_rate": len(ok) / len(results),
@@ -265,7 +300,9 @@ def _print_table(s: dict[str, Any]) -> None:
     print(f"{s['task']} | policy {s['policy']} | {s['instruction']!r} | "
           f"latency {s['latency_s']:g} s, {mode} ({src['threshold']}), {s['aggregate']} "
           f"({src['aggregate']}), torch on {s['torch_threads']} thread"
-          f"{'s' if s['torch_threads'] != 1 else ''}")  # fmt: skip
+          f"{'s' if s['torch_threads'] != 1 else ''}"
+          + ("" if s["noise_scale"] is None else
+             f", noise scale {s['noise_scale']:g} ({s['noise_from']})"))  # fmt: skip
     print(f"{'seed':>6} {'success':>7} {'time [s]':>8} {'actions':>7} {'idle':>5} "
           f"{'chunks':>6} {'errors':>6} {'lifted':>6}")  # fmt: skip
     for e in s["per_episode"]:

@@ -45,10 +45,12 @@ from policy.smolvla.checkpoint import (
     CheckpointError,
     CheckpointMismatch,
     check_features,
+    check_noise_scale,
     check_stats,
     is_hub_id,
     read_async_settings,
     read_config,
+    read_noise_scale,
     resolve_checkpoint,
 )
 from policy.smolvla.fast.switch import FastSwitch
@@ -121,11 +123,15 @@ class SmolVLABackend:
         *,
         fast: str | None = DEFAULT_FAST,
         async_settings: AsyncConfig | None = None,
+        noise_scale: float = 1.0,
     ) -> None:
         """`camera_keys`: scene camera -> the checkpoint's image key it feeds. `fast`: a preset
         name of `policy.smolvla.fast.accelerate.PRESETS` to build in the background and switch to
         (CPU only), or None for stock lerobot; an unknown name raises ValueError listing them.
-        `async_settings`: the threshold g and aggregate the checkpoint's card recommends."""
+        `async_settings`: the threshold g and aggregate the checkpoint's card recommends.
+        `noise_scale`: what the flow-matching noise each chunk starts from is multiplied by
+        (1: lerobot's sampling; 0: every chunk integrates from the noise's mean, so the same
+        observation always gives the same chunk); ValueError outside [0, 1]."""
         self.policy = policy
         self.async_settings = async_settings
         self.pre = preprocessor
@@ -140,6 +146,8 @@ class SmolVLABackend:
         #: The flow-matching noise of every chunk, re-seeded by `reset()`: an episode's chunks
         #: do not depend on what ran before it in this process (eval is reproducible per seed).
         self._noise = torch.Generator().manual_seed(NOISE_SEED)
+        self.noise_scale = check_noise_scale(noise_scale, "SmolVLABackend")
+        self.noise_from_card = False  # True where `load` took the scale from the card
         self._vision_s = 0.0
         self._vision_t0 = 0.0
         self._timed_thread: int | None = None  # only infer()'s thread times the vision tower
@@ -191,6 +199,7 @@ class SmolVLABackend:
         cfg_dict = read_config(ckpt)
         camera_keys = check_features(cfg_dict, scene_cameras)
         async_settings = read_async_settings(ckpt)
+        noise_scale = read_noise_scale(ckpt)
         for f in ("policy_preprocessor.json", "policy_postprocessor.json"):
             if not (ckpt / f).is_file():
                 raise CheckpointError(
@@ -218,7 +227,7 @@ class SmolVLABackend:
         if post_stats is None or ACTION not in post_stats:
             raise CheckpointMismatch(f"{ckpt} (postprocessor) has no stats for '{ACTION}'")
         log.info("loaded %s on %s; cameras %s", ckpt, device, camera_keys)
-        return cls(
+        backend = cls(
             policy,
             pre,
             post,
@@ -226,7 +235,10 @@ class SmolVLABackend:
             name or str(spec),
             fast=fast,
             async_settings=async_settings,
+            noise_scale=1.0 if noise_scale is None else noise_scale,
         )
+        backend.noise_from_card = noise_scale is not None
+        return backend
 
     # ---- Policy protocol ----------------------------------------------------------------
     def infer(self, obs: Observation) -> ActionChunk:
@@ -249,9 +261,9 @@ class SmolVLABackend:
             t1 = time.perf_counter()
             runner = self.fast.policy  # stock until the fast path serves
             cfg = self.policy.config
-            noise = torch.randn(1, cfg.chunk_size, cfg.max_action_dim, generator=self._noise).to(
-                cfg.device
-            )  # (1, chunk_size, max_action_dim) fp32
+            noise = self.noise_scale * torch.randn(
+                1, cfg.chunk_size, cfg.max_action_dim, generator=self._noise
+            ).to(cfg.device)  # (1, chunk_size, max_action_dim) fp32
             chunk = runner.predict_action_chunk(batch, noise=noise)  # (1, chunk_size, 6) normalized
             t2 = time.perf_counter()
             out = self.post(chunk)

@@ -7,7 +7,8 @@ name the training run dir `OUT`, `OUT/checkpoints/last/pretrained_model`, or the
 
 `read_async_settings` reads the asynchronous-inference settings a checkpoint recommends for
 itself (its `card.json`'s `async` block: threshold g, aggregate function), the settings it was
-measured at.
+measured at; `read_noise_scale` its `sampling` block: the scale of the flow-matching noise its
+chunks start from (1 = lerobot's sampling, 0 = every chunk from the noise's mean).
 
 `check_features` compares the checkpoint's declared features with this scene (state [6] and
 action [6] in SO-100 units, cameras `top` / `wrist`) and returns which checkpoint image key each
@@ -129,9 +130,51 @@ def read_async_settings(ckpt: Path) -> AsyncConfig | None:
         raise CheckpointError(f"{f}: {e}") from None
 
 
-def write_async_card(ckpt: Path, settings: AsyncConfig, what: str) -> Path:
-    """Give `ckpt` a `card.json` recommending `settings` (keeping a card it has, with its
-    `async` block replaced); `what` says where the checkpoint came from. Returns the file."""
+#: Noise scales a card may name: 0 (deterministic chunks) .. 1 (lerobot's sampling).
+NOISE_SCALE_RANGE: Final = (0.0, 1.0)
+
+
+def check_noise_scale(scale: object, where: str) -> float:
+    """`scale` as a float in `NOISE_SCALE_RANGE`, else `ValueError` naming `where`."""
+    lo, hi = NOISE_SCALE_RANGE
+    if isinstance(scale, bool) or not isinstance(scale, int | float) or not lo <= scale <= hi:
+        raise ValueError(f"{where}: the noise scale must be a number in [{lo:g}, {hi:g}], "
+                         f"got {scale!r}")  # fmt: skip
+    return float(scale)
+
+
+def read_noise_scale(ckpt: Path) -> float | None:
+    """The flow-matching noise scale `ckpt/card.json` recommends (`{"sampling":
+    {"noise_scale": s}}`), or None where there is no card or it names none. A bad block
+    raises `CheckpointError`, as in `read_async_settings`."""
+    f = ckpt / CARD
+    if not f.is_file():
+        return None
+    try:
+        card = json.loads(f.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"{f} is not valid JSON: {e}") from e
+    block = card.get("sampling") if isinstance(card, dict) else None
+    if block is None:
+        return None
+    if (
+        not isinstance(block, dict)
+        or "noise_scale" not in block
+        or set(block) - {"noise_scale", "why"}
+    ):
+        raise CheckpointError(f"{f}: 'sampling' must be an object with 'noise_scale' (and 'why')")
+    try:
+        return check_noise_scale(block["noise_scale"], str(f))
+    except ValueError as e:
+        raise CheckpointError(str(e)) from None
+
+
+def write_async_card(
+    ckpt: Path, settings: AsyncConfig | None, what: str, noise_scale: float | None = None
+) -> Path:
+    """Give `ckpt` a `card.json` recommending `settings` (its `async` block) and `noise_scale`
+    (its `sampling` block), each where given, keeping a card it has with those blocks
+    replaced; `what` says where the checkpoint came from. Returns the file."""
     f = ckpt / CARD
     card: dict[str, Any] = {"what": what}
     if f.is_file():
@@ -140,7 +183,10 @@ def write_async_card(ckpt: Path, settings: AsyncConfig, what: str) -> Path:
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
             raise CheckpointError(f"{f} is not valid JSON: {e}") from e
         card = old if isinstance(old, dict) else card
-    card["async"] = {"threshold": settings.threshold, "aggregate": settings.aggregate}
+    if settings is not None:
+        card["async"] = {"threshold": settings.threshold, "aggregate": settings.aggregate}
+    if noise_scale is not None:
+        card["sampling"] = {"noise_scale": check_noise_scale(noise_scale, str(f))}
     tmp = f.with_name(f.name + ".tmp")
     tmp.write_text(json.dumps(card, indent=2) + "\n")
     tmp.replace(f)
@@ -224,7 +270,10 @@ __all__ = [
     "check_features",
     "check_stats",
     "is_hub_id",
+    "NOISE_SCALE_RANGE",
+    "check_noise_scale",
     "read_async_settings",
+    "read_noise_scale",
     "read_config",
     "resolve_checkpoint",
     "write_async_card",

@@ -37,6 +37,7 @@ from policy.smolvla.checkpoint import (
     is_hub_id,
     read_async_settings,
     read_config,
+    read_noise_scale,
     write_async_card,
 )
 from policy.smolvla.offline import DEFAULT_CACHE
@@ -167,6 +168,8 @@ class FinetuneJob:
         self._t0 = 0.0
         #: The async settings the base's card recommends; its checkpoints inherit them.
         self.base_async: AsyncConfig | None = None
+        #: The flow-matching noise scale the base's card recommends; inherited the same way.
+        self.base_noise: float | None = None
 
     # ---- control ------------------------------------------------------------------------
     def start(self) -> None:
@@ -196,6 +199,7 @@ class FinetuneJob:
             base = base_checkpoint(req.policy, req.cache_dir)
             mapping = check_features(read_config(base), infos[0].cameras)
             self.base_async = read_async_settings(base)
+            self.base_noise = read_noise_scale(base)
             rename = {IMAGE_PREFIX + c: k for c, k in mapping.items() if k != IMAGE_PREFIX + c}
         self._lock.acquire(f"pid {os.getpid()}, out {req.out_dir}")
         try:
@@ -293,9 +297,11 @@ class FinetuneJob:
             self._tail.append("$ " + " ".join(cmd))
             code = self._train(cmd)
             ckpt = repair_last_link(req.out_dir)
-            if self.base_async is not None:
+            if self.base_async is not None or self.base_noise is not None:
                 for saved in sorted(req.out_dir.glob("checkpoints/*/pretrained_model")):
-                    write_async_card(saved, self.base_async, f"finetuned from {req.policy}")
+                    write_async_card(
+                        saved, self.base_async, f"finetuned from {req.policy}", self.base_noise
+                    )
             self._set(checkpoint=ckpt)
             if self._cancel.is_set():
                 self._set(state="cancelled")

@@ -280,11 +280,13 @@ class PolicyPanel:
             lat = "–" if np.isnan(st.latency_mean_s) else f"{1e3 * st.latency_mean_s:.0f} ms"
             p95 = "–" if np.isnan(st.latency_p95_s) else f"{1e3 * st.latency_p95_s:.0f} ms"
             speed = getattr(self.runtime.policy, "speed_status", None)  # SmolVLA: fast path
+            noise = getattr(self.runtime.policy, "noise_scale", None)  # SmolVLA: its card's
             self.counters.content = (
                 f"chunks received **{st.chunks_received}** · latency mean **{lat}**, "
                 f"p95 **{p95}** · idle ticks **{st.idle_ticks}** · overlaps aggregated "
                 f"**{st.overlaps_aggregated}** · policy **{md_escape(self.runtime.policy.name)}**"
                 + (f" · inference: {md_escape(speed())}" if callable(speed) else "")
+                + (f" · noise scale {noise:g}" if isinstance(noise, float) else "")
             )
             if st.state == "error" and st.error != self._last_error:
                 line = md_escape(st.error_line)
