@@ -82,3 +82,50 @@ def test_demos_from_recovery_starts_record_the_start_pose(tmp_path: Path, capsys
     first = ds[0][STATE].numpy()
     home = sim_to_so100(HOME_QPOS)
     assert np.abs(first[:5] - home[:5]).max() > 5.0  # SO-100 units: far from home
+
+
+@pytest.mark.slow
+def test_demos_handed_over_from_a_policy_start_where_it_left_the_arm(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`--start policy`: a learned policy (here the tiny random one) drives first, the demo is
+    the expert's correction from there, and only the expert's part is recorded."""
+    out = tmp_path / "dg_red"
+    rc = main(["demos", "--task", "pick_place(red)", "--episodes", "1", "--seed", "40",
+               "--start", "policy", "--policy", "tiny", "--handover", "0.5", "0.6",
+               "--out", str(out), "--json"])  # fmt: skip
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    summary = json.loads(captured.out.strip().splitlines()[-1])
+    assert (summary["start"], summary["policy"], summary["handover_s"]) == (
+        "policy",
+        "tiny",
+        [0.5, 0.6],
+    )
+    assert summary["recovery_starts"] == {"policy": 1} and summary["episodes_kept"] == 1
+    ds = LeRobotDataset("local/dg_red", root=out, video_backend="pyav")
+    first = ds[0][STATE].numpy()
+    home = sim_to_so100(HOME_QPOS)
+    assert np.abs(first[:5] - home[:5]).max() > 1.0  # SO-100 units: the policy moved it
+
+
+@pytest.mark.parametrize(
+    ("argv", "says"),
+    [
+        (["--handover", "0", "1"], "--handover: want 0 < MIN <= MAX <= 10 s"),
+        (["--handover", "2", "1"], "--handover: want 0 < MIN <= MAX"),
+        (["--handover", "nan", "1"], "got nan 1"),
+        (["--handover", "1", "11"], "half the task's time limit"),
+        (["--policy", "scripted"], "wants a learned policy, not 'scripted'"),
+        (["--policy", "/no/such/ckpt"], "cannot use policy '/no/such/ckpt'"),
+    ],
+)
+def test_a_bad_policy_start_is_refused_with_what_is_wrong(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], argv: list[str], says: str
+) -> None:
+    out = tmp_path / "dg"
+    rc = main(["demos", "--task", "pick_place(red)", "--episodes", "1", "--start", "policy",
+               "--out", str(out), *argv])  # fmt: skip
+    err = capsys.readouterr().err
+    assert rc != 0 and says in err, err
+    assert not out.exists()  # nothing written

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.runtime.rollout import EpisodeResult, run_episode
+from app.runtime.rollout import EpisodeResult, drive_policy, run_episode
 from policy.types import ActionChunk, Observation
 from scenes.env import TabletopEnv
 from scenes.so100 import MOTOR_NAMES
@@ -103,3 +103,16 @@ def test_camera_policies_get_images(env: TabletopEnv) -> None:
     assert len(policy.calls) == 1
     image = policy.calls[0].images["top"]
     assert image.shape == (256, 256, 3) and image.dtype == np.uint8 and image.std() > 1.0
+
+
+def test_drive_policy_hands_over_the_state_it_reached(env: TabletopEnv) -> None:
+    """`demos --start policy`: a policy drives for some ticks without a reset, the episode
+    then goes on from there; it stops early, and says so, if the task succeeds first."""
+    env.reset(0)
+    start = env.joints()[PAN]
+    assert not drive_policy(env, PanTask(goal_deg=90.0), PanPolicy(), ticks=20)
+    assert env.tick == 20 and env.joints()[PAN] > start + 1.0  # turned, not reset
+    task = PanTask(goal_deg=start + 3.0)
+    assert drive_policy(env, task, PanPolicy(), ticks=300)
+    assert env.tick < 320 and task.success(env)
+    assert task.initialized_with == []  # the scene was not re-initialised

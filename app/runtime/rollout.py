@@ -15,7 +15,7 @@ from typing import Final, Protocol
 import numpy as np
 
 from app.runtime.observe import SnapshotCameras, observation
-from policy.runtime.controller import AsyncConfig, AsyncController
+from policy.runtime.controller import AsyncConfig, AsyncController, ControllerStatus
 from policy.runtime.workers import InlineWorker
 from policy.types import Observation, Policy
 from scenes.env import TabletopEnv
@@ -96,19 +96,68 @@ def run_episode(
     `on_reset` may change the scene after the reset, before the first tick (e.g. a recovery
     start, `policy.expert.recovery`).
     """
-    config = AsyncConfig(threshold=threshold, aggregate=aggregate)
     env.reset(seed)
     task.initialize_episode(env, np.random.default_rng(seed))
     if on_reset is not None:
         on_reset(env)
-    policy.reset()
+    max_ticks = math.ceil(task.time_limit_s * CONTROL_HZ - 1e-9)
     text = instruction if instruction is not None else task.default_instruction
+    config = AsyncConfig(threshold=threshold, aggregate=aggregate)
+    success, lifted, s = _drive(env, task, policy, text, config, latency_s, max_ticks, on_tick)
+    return EpisodeResult(
+        seed=seed,
+        success=success,
+        time_s=env.time,
+        ticks=env.tick,
+        actions=s.actions_executed,
+        idle_ticks=s.idle_ticks,
+        waiting_ticks=s.waiting_ticks,
+        chunks=s.chunks_received,
+        mean_latency_s=s.latency_mean_s,
+        errors=s.errors,
+        lifted=lifted,
+    )
+
+
+def drive_policy(
+    env: TabletopEnv,
+    task: Task,
+    policy: Policy,
+    *,
+    ticks: int,
+    instruction: str | None = None,
+    threshold: float = 0.7,
+    aggregate: str = "weighted_average",
+) -> bool:
+    """Run `policy` on `env` as it is (no reset) for at most `ticks` control ticks, as
+    `run_episode` does; True if the task succeeded on the way (the run stops there).
+
+    For a start that hands a policy's own state over to the expert (`demos --start policy`):
+    the demo then begins where the policy left the arm and the cubes."""
+    text = instruction if instruction is not None else task.default_instruction
+    config = AsyncConfig(threshold=threshold, aggregate=aggregate)
+    success, _, _ = _drive(env, task, policy, text, config, 0.0, env.tick + ticks, None)
+    return success
+
+
+def _drive(
+    env: TabletopEnv,
+    task: Task,
+    policy: Policy,
+    text: str,
+    config: AsyncConfig,
+    latency_s: float,
+    max_ticks: int,
+    on_tick: OnTick | None,
+) -> tuple[bool, str | None, ControllerStatus]:
+    """Step `env` under `policy` until success or tick `max_ticks`: (success, the first cube
+    lifted or None, the controller's final status)."""
+    policy.reset()
     cameras = SnapshotCameras(env.model, policy.cameras)  # renders only if cameras are named
     controller = AsyncController(
         InlineWorker(policy, latency_s, CONTROL_HZ), policy.chunk_size, config
     )
     controller.start(text)
-    max_ticks = math.ceil(task.time_limit_s * CONTROL_HZ - 1e-9)
     latest: dict[int, Observation] = {}  # tick -> its observation, built at most once
 
     def observe(text: str) -> Observation:
@@ -137,17 +186,4 @@ def run_episode(
                 break
     finally:
         cameras.close()
-    s = controller.status()
-    return EpisodeResult(
-        seed=seed,
-        success=success,
-        time_s=env.time,
-        ticks=env.tick,
-        actions=s.actions_executed,
-        idle_ticks=s.idle_ticks,
-        waiting_ticks=s.waiting_ticks,
-        chunks=s.chunks_received,
-        mean_latency_s=s.latency_mean_s,
-        errors=s.errors,
-        lifted=lifted,
-    )
+    return success, lifted, controller.status()
