@@ -28,6 +28,11 @@ def test_the_starter_loads_offline_and_predicts_a_chunk_in_joint_units(tmp_path:
     ckpt = starter_checkpoint(tmp_path)
     config = json.loads((ckpt / "config.json").read_text())
     assert Path(config["vlm_model_name"]).is_dir()  # this machine's SmolVLM, built offline
+    pre = json.loads((ckpt / "policy_preprocessor.json").read_text())
+    (tokenizer,) = [
+        s["config"]["tokenizer_name"] for s in pre["steps"] if "tokenizer_name" in s["config"]
+    ]
+    assert tokenizer == config["vlm_model_name"]  # not the trainer's machine's path
     env = TabletopEnv()
     env.reset(5000)
     policy = load_policy_spec("starter", env.model, cache_dir=tmp_path, fast=None)

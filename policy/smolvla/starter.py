@@ -5,8 +5,9 @@ of `pick_place` in every colour, a vision encoder pretrained on labelled sim ren
 `smolvla-playground pretrain`, then `lerobot-train`, a second stage adding demos that start
 where a failing policy ends up, `demos --start recovery`); what it scores is in
 `MODEL_DIR/card.json` and benchmarks/README.md. The shipped config names the SmolVLM
-directory of the machine that trained it, so `starter_checkpoint()` makes a copy that names
-this machine's (built offline).
+directory of the machine that trained it (in `config.json` and as the tokenizer of
+`policy_preprocessor.json`), so `starter_checkpoint()` makes a copy that names this machine's
+(built offline) in both.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from policy.smolvla.checkpoint import CheckpointError
 from policy.smolvla.offline import DEFAULT_CACHE, build_smolvlm_dir, built_size
 
 MODEL_DIR: Final = Path(__file__).with_name("starter_model")  # a lerobot `pretrained_model`
+PREPROCESSOR: Final = "policy_preprocessor.json"  # lerobot's name for the input pipeline
 
 
 def _digest(directory: Path) -> str:
@@ -47,10 +49,16 @@ def starter_checkpoint(cache_dir: str | Path | None = None) -> Path:
             f"the starter's config names no SmolVLM this project builds: "
             f"{config.get('vlm_model_name')!r}"
         )
+    trained_on = config["vlm_model_name"]
     config["vlm_model_name"] = str(build_smolvlm_dir(built[0], base))
     tmp = base / f"{out.name}.tmp{os.getpid()}"
     shutil.copytree(MODEL_DIR, tmp, dirs_exist_ok=True)
     (tmp / "config.json").write_text(json.dumps(config, indent=4))
+    pre = json.loads((MODEL_DIR / PREPROCESSOR).read_text())
+    for step in pre["steps"]:
+        if step.get("config", {}).get("tokenizer_name") == trained_on:
+            step["config"]["tokenizer_name"] = config["vlm_model_name"]
+    (tmp / PREPROCESSOR).write_text(json.dumps(pre, indent=2))
     if out.exists():  # another process finished first
         shutil.rmtree(tmp)
     else:
