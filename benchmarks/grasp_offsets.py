@@ -1,7 +1,10 @@
 """Where a policy closes its jaws, relative to the cube it was told to pick: why episodes fail.
 
-Runs `eval`'s step-locked rollout (`app.runtime.rollout.run_episode`, threshold 0.7, no added
-latency) of `--policy` on `pick_place(<colour>)` for `--episodes` seeds from `--seed`, and
+Runs `eval`'s step-locked rollout (`app.runtime.rollout.run_episode`, no added latency) of
+`--policy` on `pick_place(<colour>)` for `--episodes` seeds from `--seed`, at the settings
+`eval` would use (`--threshold`, `--aggregate`, `--noise-scale` left out: the policy's card's,
+else g 0.7, `weighted_average`, noise 1; the ninth to eleventh sessions' rows were taken at
+those defaults, so pass them to reproduce a row), and
 records, every control tick, the tool centre point (TCP, between the finger pads) and the
 instructed cube's centre. A *close* is a tick where the commanded gripper falls through
 `CLOSE_BELOW` (SO-100 units, 0 closed .. 100 open). For each episode it reports success, the
@@ -38,7 +41,7 @@ CLOSE_BELOW = 10.0  # [SO-100 gripper units] a commanded close passes through th
 LOW_M = 0.03  # [m] a close with the TCP this near the cube's centre height is a grasp attempt
 
 
-def trace_episode(env, task, policy, colour: str, seed: int) -> dict:
+def trace_episode(env, task, policy, colour: str, seed: int, settings=None) -> dict:
     """One episode's success and its closes (time [s], the cube's offset from the expert's
     grasp point in the TCP frame, x and y and their norm [mm], the TCP's height above the cube
     centre [mm])."""
@@ -62,7 +65,8 @@ def trace_episode(env, task, policy, colour: str, seed: int) -> dict:
 
     env.step = traced
     try:
-        result = run_episode(env, task, policy, seed=seed)
+        g, agg = (0.7, "weighted_average") if settings is None else settings
+        result = run_episode(env, task, policy, seed=seed, threshold=g, aggregate=agg)
     finally:
         del env.step  # the instance attribute: the class's method again
     # (ticks, 5): cube offset x, y [m], TCP height [m], commanded gripper, yaw off the faces [rad]
@@ -98,6 +102,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=6000)
     p.add_argument("--episodes", type=int, default=17)
     p.add_argument("--name", default="grasp_offsets")
+    p.add_argument("--threshold", type=float, help="default: the card's, else 0.7")
+    p.add_argument("--aggregate", help="default: the card's, else weighted_average")
+    p.add_argument("--noise-scale", type=float, help="default: the card's, else 1")
     args = p.parse_args(argv)
 
     from app.runtime.policies import load_policy
@@ -106,11 +113,20 @@ def main(argv: list[str] | None = None) -> int:
 
     env = TabletopEnv()
     policy = load_policy(args.policy, env.model, inference="stock", wait=True)
+    from policy.runtime.controller import AsyncConfig, recommended_async
+
+    card = recommended_async(policy) or AsyncConfig()
+    args.threshold = card.threshold if args.threshold is None else args.threshold
+    args.aggregate = card.aggregate if args.aggregate is None else args.aggregate
+    if args.noise_scale is not None:
+        policy.noise_scale = args.noise_scale
+    args.noise_scale = getattr(policy, "noise_scale", None)
+    print(f"g {args.threshold:g}, {args.aggregate}, noise scale {args.noise_scale}")
     task = TaskSpec.parse(f"pick_place({args.colour})").build()
     out = []
     print("seed  success  first low close: x, y, |xy| [mm]  dz [mm]  yaw [deg]  t [s]  closes")
     for seed in range(args.seed, args.seed + args.episodes):
-        r = trace_episode(env, task, policy, args.colour, seed)
+        r = trace_episode(env, task, policy, args.colour, seed, (args.threshold, args.aggregate))
         out.append(r)
         nan = float("nan")
         f = r["first_low_close"] or dict(x_mm=nan, y_mm=nan, xy_mm=nan, dz_mm=nan, yaw_deg=nan)
