@@ -69,6 +69,9 @@ def points(args: argparse.Namespace) -> list[dict]:
     starts = dict(s.split("=", 1) for s in args.start_policy)
     after = dict(s.split("=", 1) for s in args.continues)
     total_min = {label: float(seconds) / 60 for label, _, seconds in args.run}
+    unknown = (set(starts) | set(after) | set(after.values())) - set(total_min)
+    if unknown:
+        raise SystemExit(f"--start-policy/--continues name no --run label: {sorted(unknown)}")
     out = []
     for label, run_dir, seconds in args.run:
         offset, prev = 0.0, after.get(label)
