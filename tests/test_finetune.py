@@ -187,6 +187,41 @@ def test_a_finetune_passes_on_the_async_settings_its_base_names(
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("train_backbone", [True, False])
+def test_train_backbone_overrides_what_the_base_froze(
+    dataset: Path, cache: Path, tmp_path: Path, train_backbone: bool
+) -> None:
+    """`finetune --train-backbone` on a checkpoint base (which keeps its own freezing by
+    default) trains the VLM too, `--no-train-backbone` freezes it: what lerobot-train saved in
+    the new checkpoint's config says so, and its VLM weights moved only when trained."""
+    from safetensors.numpy import load_file
+
+    from policy.smolvla.offline import build_random_pretrained
+
+    base = build_random_pretrained(tmp_path / "base", "tiny", cache_dir=cache)
+    out = tmp_path / "run"
+    request = _request(
+        (dataset,), out, cache, policy=str(base), steps=3, batch_size=1,
+        train_backbone=train_backbone, lr=1e-2,
+    )  # fmt: skip
+    job = FinetuneJob(request, lock_path=tmp_path / "lock")
+    job.start()
+    p = job.wait(600)
+    assert p.state == "done", f"{p.error}\n" + "\n".join(p.log_tail)
+    config = json.loads((p.checkpoint / "config.json").read_text())
+    assert config["freeze_vision_encoder"] is (not train_backbone)
+    assert config["train_expert_only"] is (not train_backbone)
+    before, after = (
+        load_file(base / "model.safetensors"),
+        load_file(p.checkpoint / "model.safetensors"),
+    )
+    vision = [k for k in before if "vision_model" in k and k.endswith("weight")]
+    assert vision
+    moved = any(not np.array_equal(before[k], after[k]) for k in vision)
+    assert moved is train_backbone
+
+
+@pytest.mark.slow
 def test_cancel_keeps_checkpoints_and_a_second_finetune_is_refused(
     dataset: Path, cache: Path, tmp_path: Path
 ) -> None:

@@ -58,6 +58,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="peak learning rate (default: the base's; a checkpoint keeps the one it had)",
     )
+    p.add_argument(
+        "--train-backbone",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="train the VLM (vision encoder and SmolLM layers) too, or freeze it (default: the "
+        "base's own)",
+    )
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="new run directory")
     p.add_argument("--save-freq", type=int, default=0, help="steps between checkpoints (0: ~4)")
     p.add_argument(
@@ -126,6 +133,7 @@ def run(args: argparse.Namespace) -> int:
             batch_size=args.batch_size,
             out_dir=args.out,
             lr=args.lr,
+            train_backbone=args.train_backbone,
             save_freq=args.save_freq,
             device=args.device or _default_device(),
             num_processes=args.num_processes,

@@ -66,6 +66,9 @@ class FinetuneRequest:
     batch_size: int
     out_dir: Path
     lr: float | None = None  # peak learning rate; None = the base's (its recipe or its config)
+    #: Train the VLM too (SigLIP and the SmolLM layers), not only the action expert: True
+    #: unfreezes it, False freezes it, None keeps the base's (its recipe or its config).
+    train_backbone: bool | None = None
     save_freq: int = 0  # [steps] between checkpoints; 0 = about 4 per run
     log_freq: int = 1  # [steps] between log lines (each gives a loss point)
     device: str = "cpu"
@@ -121,6 +124,15 @@ class FinetuneProgress:
     @property
     def finished(self) -> bool:
         return self.state in ("done", "failed", "cancelled")
+
+
+def backbone_args(train_backbone: bool | None) -> list[str]:
+    """lerobot-train's freezing flags for `FinetuneRequest.train_backbone` (none for None:
+    the base's own)."""
+    if train_backbone is None:
+        return []
+    frozen = str(not train_backbone).lower()
+    return [f"--policy.freeze_vision_encoder={frozen}", f"--policy.train_expert_only={frozen}"]
 
 
 def eval_args(req: FinetuneRequest) -> list[str]:
@@ -209,6 +221,7 @@ class FinetuneJob:
             raise
         if req.lr is not None:  # after the base's own (the last value wins)
             args.append(f"--policy.optimizer_lr={req.lr:g}")
+        args += backbone_args(req.train_backbone)
         if rename:
             args.append(f"--rename_map={json.dumps(rename)}")
         self._t0 = time.monotonic()
@@ -369,6 +382,7 @@ __all__ = [
     "FinetuneProgress",
     "FinetuneRequest",
     "NoEpisodesError",
+    "backbone_args",
     "eval_args",
     "finetune_running",
     "parse_eval",
