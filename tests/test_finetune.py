@@ -186,6 +186,21 @@ def test_a_finetune_passes_on_the_async_settings_its_base_names(
     assert card["what"] == f"finetuned from {base}"
 
 
+def test_a_merged_dataset_is_refused_for_a_second_merge_with_why(tmp_path: Path) -> None:
+    """A finetune's `RUN.dataset` (lerobot's merge of its datasets) trains alone, but merged
+    again with another lerobot 0.6.1 fails on files it lists and lacks: the finetune is
+    refused before it starts, naming the dataset and what to train on instead."""
+    from policy.train.data import FinetuneError, check_datasets, merge_datasets
+
+    a, b, c = (write_dataset(tmp_path / "data", n, episodes=2, ticks=6) for n in "abc")
+    infos = check_datasets([a, b])  # plain recordings merge
+    merged = merge_datasets(infos, tmp_path / "runs" / "r1.dataset")
+    assert check_datasets([merged])[0].episodes == 4  # alone: trained on as it is
+    with pytest.raises(FinetuneError, match="written by a merge") as e:
+        check_datasets([merged, c])
+    assert "r1.dataset" in str(e.value) and "datasets it was merged from" in str(e.value)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("train_backbone", [True, False])
 def test_train_backbone_overrides_what_the_base_froze(

@@ -70,4 +70,32 @@ def missing_parts(root: str | Path) -> list[str]:
     return problems
 
 
-__all__ = ["missing_parts"]
+def remerge_problem(root: str | Path) -> str | None:
+    """Why lerobot 0.6.1's `aggregate_datasets` cannot merge the dataset at `root` again, or
+    None. A dataset that merge wrote (a finetune's `RUN.dataset`) lists its episodes' metadata
+    as in `meta/episodes/` files that were never written (`meta/episodes/file_index` counts
+    one file per source dataset while they were all written into one); lerobot loads it
+    (it reads every file there) but a second merge opens the listed files and fails
+    (lerobot PR #2861, after 0.6.1)."""
+    root = Path(root)
+    files = sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
+    columns = ["meta/episodes/chunk_index", "meta/episodes/file_index"]
+    try:
+        meta = _read(files, columns).to_pydict()
+    except (pa.ArrowInvalid, KeyError, OSError, ValueError):
+        return None  # older layouts carry no such columns; missing_parts reports damage
+    listed = {
+        f"meta/episodes/chunk-{c:03d}/file-{f:03d}.parquet"
+        for c, f in zip(*meta.values(), strict=True)
+    }
+    absent = sorted(p for p in listed if not (root / p).is_file())
+    if not absent:
+        return None
+    return (
+        f"{root} lists episode metadata in {len(absent)} file(s) it does not have "
+        f"({absent[0]}, ...): it was written by a merge (lerobot 0.6.1's aggregate), which "
+        "cannot merge it again. Train on it alone, or on the datasets it was merged from"
+    )
+
+
+__all__ = ["missing_parts", "remerge_problem"]

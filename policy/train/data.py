@@ -13,7 +13,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from policy.data.integrity import missing_parts
+from policy.data.integrity import missing_parts, remerge_problem
 from policy.data.journal import EpisodeJournal
 from policy.features import ACTION, IMAGE_PREFIX, STATE
 from policy.smolvla.checkpoint import CheckpointError
@@ -85,6 +85,10 @@ def check_datasets(roots: list[str | Path] | tuple[str | Path, ...]) -> list[Dat
             )
     if len({d.root.resolve() for d in infos}) != len(infos):
         raise FinetuneError("the same dataset is listed twice")
+    if len(infos) > 1:  # they will be merged
+        for d in infos:
+            if problem := remerge_problem(d.root):
+                raise FinetuneError(problem)
     return infos
 
 
