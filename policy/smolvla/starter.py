@@ -1,9 +1,11 @@
 """The starter policy: a small SmolVLA trained by this project, shipped with it (about 2 MB).
 
-Trained offline on this kind of CPU by `benchmarks/learning_starter.py` (scripted-expert demos
-of `pick_place` in every colour, a vision encoder pretrained on labelled sim renders by
-`smolvla-playground pretrain`, then `lerobot-train`, a second stage adding demos that start
-where a failing policy ends up, `demos --start recovery`); what it scores is in
+Trained offline on this kind of CPU, on scripted-expert demos of `pick_place` in every colour
+and of `stack(red,blue)`: first a `pick_place` starter (`benchmarks/learning_starter.py`: a
+vision encoder pretrained on labelled sim renders by `smolvla-playground pretrain`, then
+`lerobot-train` on demos from home and from recovery starts, `demos --start recovery`), then
+`benchmarks/starter_chain.py` (stack demos, DAgger rounds from the policy's own states,
+`demos --start policy`, both tasks together, the VLM trained too). What it scores is in
 `MODEL_DIR/card.json` and benchmarks/README.md. The shipped config names the SmolVLM
 directory of the machine that trained it (in `config.json` and as the tokenizer of
 `policy_preprocessor.json`), so `starter_checkpoint()` makes a copy that names this machine's

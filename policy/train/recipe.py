@@ -55,8 +55,8 @@ SMALL: Final = Recipe(steps=6000, train_backbone=True, step_s=0.30)
 #: lerobot-train keeps the base's own settings (lr 1e-3, vision encoder frozen); this gives the
 #: steps and batch size the Finetune panel starts from and the time it expects.
 PRETRAINED: Final = Recipe(steps=6000, step_s=0.33)
-#: Few-shot from the shipped starter (`finetune --policy starter`, its settings kept: VLM
-#: frozen, lr 1e-3): at most 10 minutes of one core.
+#: Few-shot from the shipped starter (`finetune --policy starter`, its settings kept: the VLM
+#: trained too, lr 3e-4; `--no-train-backbone` freezes it): at most 10 minutes of one core.
 FEW_SHOT: Final = Recipe(steps=1500, step_s=0.33)
 RECIPES: Final = {"tiny": DEFAULT, "small": SMALL, "starter": FEW_SHOT}
 
