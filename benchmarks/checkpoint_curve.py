@@ -45,20 +45,26 @@ def eval_cmd(policy: str, args: argparse.Namespace) -> list[str]:
             f"{args.noise_scale:g}", "--threads", "1", "--json"]  # fmt: skip
 
 
-def evaluate(policy: str, cache: Path, core: int, args: argparse.Namespace) -> dict:
-    """One cached `eval` of `policy`, pinned to `core`."""
+def run_cached(cmd: list[str], cache: Path, core: int) -> dict:
+    """The JSON line of the `eval` command `cmd` (its argv), run pinned to `core` with one torch
+    thread, cached in `cache` (stderr in `cache`.log); skipped when `cache` exists."""
     if not cache.is_file():
         env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1"}
-        cmd = ["taskset", "-c", str(core), *eval_cmd(policy, args)]
+        pinned = ["taskset", "-c", str(core), *cmd]
         log = cache.with_suffix(".log")
         cache.parent.mkdir(parents=True, exist_ok=True)
         with log.open("w") as err:
-            proc = subprocess.run(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=err,
+            proc = subprocess.run(pinned, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=err,
                                   text=True)  # fmt: skip
         if proc.returncode != 0:
-            raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}); see {log}")
+            raise RuntimeError(f"{' '.join(pinned)} failed ({proc.returncode}); see {log}")
         cache.write_text(proc.stdout.strip().splitlines()[-1])
     return json.loads(cache.read_text())
+
+
+def evaluate(policy: str, cache: Path, core: int, args: argparse.Namespace) -> dict:
+    """One cached `eval` of `policy`, pinned to `core`."""
+    return run_cached(eval_cmd(policy, args), cache, core)
 
 
 def points(args: argparse.Namespace) -> list[dict]:

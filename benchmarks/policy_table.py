@@ -20,8 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
 from math import comb
@@ -29,8 +27,10 @@ from pathlib import Path
 from queue import Queue
 
 ROOT = Path(__file__).resolve().parents[1]
-RESULTS = ROOT / "benchmarks" / "results"
-CLI = [sys.executable, "-m", "app.cli.main"]
+sys.path.insert(0, str(ROOT))  # benchmarks.checkpoint_curve
+
+from benchmarks.checkpoint_curve import CLI, RESULTS, run_cached  # noqa: E402
+
 SETS: dict[str, list[tuple[str, int, int]]] = {  # (task, first seed, episodes)
     "h50": [("pick_place(red)", 6000, 17), ("pick_place(green)", 6017, 17),
             ("pick_place(blue)", 6034, 16)],
@@ -48,21 +48,11 @@ def instructed(task: str) -> str:
 
 def evaluate(label: str, policy: str, spec: tuple[str, int, int], core: int, args) -> dict:
     task, seed, n = spec
-    cache = args.work / "evals" / f"{label}_{task}_{seed}_{n}.json"
-    if not cache.is_file():
-        cmd = ["taskset", "-c", str(core), *CLI, "eval", "--policy", policy, "--task", task,
-               "--episodes", str(n), "--seed", str(seed), "--inference", "stock",
-               "--threshold", f"{args.threshold:g}", "--aggregate", args.aggregate,
-               "--noise-scale", f"{args.noise_scale:g}", "--threads", "1", "--json"]  # fmt: skip
-        env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1"}
-        cache.parent.mkdir(parents=True, exist_ok=True)
-        with cache.with_suffix(".log").open("w") as err:
-            proc = subprocess.run(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=err,
-                                  text=True)  # fmt: skip
-        if proc.returncode != 0:
-            raise SystemExit(f"{' '.join(cmd)} failed ({proc.returncode}); see {cache}.log")
-        cache.write_text(proc.stdout.strip().splitlines()[-1])
-    return json.loads(cache.read_text())
+    cmd = [*CLI, "eval", "--policy", policy, "--task", task, "--episodes", str(n), "--seed",
+           str(seed), "--inference", "stock", "--threshold", f"{args.threshold:g}",
+           "--aggregate", args.aggregate, "--noise-scale", f"{args.noise_scale:g}", "--threads",
+           "1", "--json"]  # fmt: skip
+    return run_cached(cmd, args.work / "evals" / f"{label}_{task}_{seed}_{n}.json", core)
 
 
 def sign_test(b: int, c: int) -> float:
