@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -158,6 +159,46 @@ def test_expert_refuses_bad_instructions(env: TabletopEnv, expert: ScriptedExper
     with pytest.raises(InstructionError, match="no purple cube"):
         expert.infer(_observe(env, "put the purple cube in the bin"))
     assert expert.name == "scripted" and expert.cameras == () and expert.needs_cubes
+
+
+def _hover_off_goal(env: TabletopEnv, expert: ScriptedExpert) -> np.ndarray:
+    """Stack seed 0 with the expert until it carries the red cube over the blue one at the
+    carry height; then slide the blue cube 15 mm so the held cube is just off its goal,
+    as a learned policy leaves it. Returns the held cube's centre [m]."""
+    task = make_task("stack", "red", "blue")
+    env.reset(0)
+    task.initialize_episode(env, np.random.default_rng(0))
+    while env.tick < task.time_limit_s * CONTROL_HZ:
+        for action in expert.infer(_observe(env, task.default_instruction)).actions:
+            env.step(action)
+            red, blue = env.cube_pos("red"), env.cube_pos("blue")
+            if np.linalg.norm(red[:2] - blue[:2]) < 0.005 and red[2] > blue[2] + 0.06:
+                env.set_cube_pose("blue", blue + np.array([0.012, 0.009, 0.0]))
+                mujoco.mj_forward(env.model, env.data)  # the snapshot's cube poses
+                return red
+    raise AssertionError("the expert never carried the red cube over the blue one")
+
+
+def test_a_cube_held_just_off_its_goal_goes_down_at_once(env: TabletopEnv) -> None:
+    """Held 15 mm off above the goal, the expert goes down at once (over 15 mm in its chunk's
+    first 8 ticks), correcting the offset on the way, and still stacks; with `descend_tol = 0`
+    it first moves over the goal and stops, level in those ticks (under 8 mm): the labels a
+    learned policy hovering a few mm off its goal gets from DAgger."""
+    drops = {}
+    for tol in (ExpertConfig().descend_tol, 0.0):
+        expert = ScriptedExpert(env.model, ExpertConfig(descend_tol=tol))
+        held = _hover_off_goal(env, expert)
+        actions = expert.infer(_observe(env, "stack the red cube on the blue cube")).actions
+        for action in actions[:8]:
+            env.step(action)
+        drops[tol] = held[2] - env.cube_pos("red")[2]
+        if tol > 0:
+            task = make_task("stack", "red", "blue")
+            for _ in range(6):
+                for action in expert.infer(_observe(env, task.default_instruction)).actions:
+                    env.step(action)
+            assert task.success(env)
+    assert drops[ExpertConfig().descend_tol] > 0.015 > 0.008 > drops[0.0], drops
 
 
 ASYNC_CASES = [
