@@ -4,7 +4,9 @@
 Every step is the CLI a user runs, in a subprocess, skipped when its output exists in `--work`
 (so a run can be resumed):
 - `demos --task TASK --episodes N --seed --demo-seed` into `WORK/demos_n<N>` (the new demos;
-  seeds 700 on are in no starter dataset and in no held-out set);
+  seeds 700 on are in no starter dataset and in no held-out set); with `--demo-start policy`,
+  DAgger demos into `WORK/dagger_n<N>`: the starter drives each for a random `--handover` time
+  and the expert records the rest (what a user does by taking over from the policy);
 - one `finetune` per arm into `WORK/<arm>_n<N>`, `--steps` optimizer steps (the Finetune panel's
   few-shot recipe: 1500 steps, about 8 minutes of a quiet core):
   - `finetune`: `--policy starter` on the new demos only, at `--lr`;
@@ -117,6 +119,12 @@ def main() -> None:
     ap.add_argument("--task", default="pick_place(red)", help="the demonstrated task spec")
     ap.add_argument("--demos", type=int, nargs="+", default=[10], help="new demos (a curve)")
     ap.add_argument("--demo-seed", type=int, default=700)
+    ap.add_argument(
+        "--demo-start", choices=("home", "policy"), default="home",
+        help="policy: DAgger demos (`demos --start policy`): the starter drives for a random "
+        "--handover time, the expert records the rest (into WORK/dagger_n<N>)",
+    )  # fmt: skip
+    ap.add_argument("--handover", type=float, nargs=2, default=(1.0, 8.0), metavar=("MIN", "MAX"))
     ap.add_argument("--arms", nargs="+", choices=ARMS, default=list(ARMS))
     ap.add_argument(
         "--starter", default="starter", help="the base of `finetune`/`replay` (a checkpoint)"
@@ -142,10 +150,13 @@ def main() -> None:
     started = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     rows = []
     for n in args.demos:
-        demos = args.work / f"demos_n{n}"
+        demos = args.work / (f"demos_n{n}" if args.demo_start == "home" else f"dagger_n{n}")
         if not demos.exists():
+            dagger = ["--start", "policy", "--policy", args.starter, "--handover",
+                      *(f"{h:g}" for h in args.handover)]  # fmt: skip
             run([*CLI, "demos", "--task", args.task, "--episodes", str(n), "--seed",
-                 str(args.demo_seed), "--out", str(demos), "--json"], log)  # fmt: skip
+                 str(args.demo_seed), "--out", str(demos), "--json",
+                 *(dagger if args.demo_start == "policy" else [])], log)  # fmt: skip
         for arm in args.arms:
             policy, train_s = train(arm, n if arm != "starter" else 0, demos, args, log)
             r = evaluate(arm, n if arm != "starter" else 0, policy, args, log)

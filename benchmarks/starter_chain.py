@@ -16,11 +16,19 @@ The stages, in order (`STAGES`; each finetune starts from the stage before):
    of the same recipe fell back, benchmarks/README.md "thirteenth session");
 5. `both`: `r3` on the `pick_place` demos and every stack demo, VLM frozen;
 6. `seeing`: `both` on the same demos with its VLM trained too (`finetune --train-backbone`);
-7. `r5`: 60 DAgger demos from `seeing`, then `seeing` on everything.
+7. `r5`: 60 DAgger demos from `seeing`, then `seeing` on everything;
+8. `f1`, `f2`: two DAgger rounds whose expert descends at once when the cube it carries is
+   near above its goal (`ExpertConfig.descend_tol`, fifteenth session), each policy driving
+   at the shipped card's settings; each round trains on the `pick_place` demos, the 120 stack
+   demos from home and these rounds' demos only: the earlier rounds' labels ("move over the
+   goal, stop, then descend") kept the policy hovering.
 
-The last stage's last checkpoint is the starter (`policy/smolvla/starter_model`, after its
-card is written from `eval`s). Stage wall times are written to `WORK/times.json`. About 3 h
-of this 2-core machine from the first starter (an AVX-512 EPYC; earlier VMs were 2x slower).
+The stages before `f1` were recorded by the expert before its descend rule (a rebuild records
+them with today's expert, and the chain's checkpoints drive its DAgger rounds without a card,
+at `demos`' defaults, as the shipped runs did). The last stage's last checkpoint is the
+starter (`policy/smolvla/starter_model`, after its card is written from `eval`s). Stage wall
+times are written to `WORK/times.json`. About 3.7 h of this 2-core machine from the first
+starter (an AVX-512 EPYC; earlier VMs were 2x slower).
 
     .venv/bin/python benchmarks/starter_chain.py --base FIRST_STARTER --work benchmarks/out/chain
 """
@@ -56,6 +64,8 @@ class Demos:
     policy: str | None = None
     handover: tuple[float, float] = (1.0, 8.0)
     halves: bool = True
+    half_step: int = 500  # the second half's first seed is `seed` + this
+    card: bool = False  # the driving policy at the shipped card's async and noise settings
 
 
 @dataclass(frozen=True)
@@ -77,6 +87,7 @@ PICK = tuple(
     for kind, n, off, start in (("pp", 30, 0, "home"), ("rec", 20, 2000, "recovery"))
 )
 STACK_DATA = ("stack", "dag1", "dag2", "dag3", "dag4")
+PICK_DATA = tuple(d.name for d in PICK)
 STAGES: tuple[Demos | Train, ...] = (
     *PICK,
     Demos("stack", STACK, 120, 4000),
@@ -88,11 +99,16 @@ STAGES: tuple[Demos | Train, ...] = (
     Demos("dag3", STACK, 60, 14000, "policy", "r2"),
     Train("r3", "r2", STACK_DATA[:4], 4000, 5e-4),
     Demos("dag4", STACK, 60, 16000, "policy", "r3"),
-    Train("both", "r3", (*(d.name for d in PICK), *STACK_DATA), 4000, 3e-4),
-    Train("seeing", "both", (*(d.name for d in PICK), *STACK_DATA), 3000, 3e-4, True),
+    Train("both", "r3", (*PICK_DATA, *STACK_DATA), 4000, 3e-4),
+    Train("seeing", "both", (*PICK_DATA, *STACK_DATA), 3000, 3e-4, True),
     Demos("dag5", STACK, 60, 11000, "policy", "seeing"),
-    Train("r5", "seeing", (*(d.name for d in PICK), *STACK_DATA, "dag5"), 3000, 3e-4),
+    Train("r5", "seeing", (*PICK_DATA, *STACK_DATA, "dag5"), 3000, 3e-4),
+    Demos("fun1", STACK, 60, 20000, "policy", "r5", half_step=100, card=True),
+    Train("f1", "r5", (*PICK_DATA, "stack", "fun1"), 3000, 3e-4),
+    Demos("fun2", STACK, 60, 20200, "policy", "f1", half_step=100, card=True),
+    Train("f2", "f1", (*PICK_DATA, "stack", "fun1", "fun2"), 3000, 3e-4),
 )
+SHIPPED_CARD = ROOT / "policy" / "smolvla" / "starter_model" / "card.json"
 
 
 def model(work: Path, stage: str) -> Path:
@@ -127,14 +143,25 @@ def demos_cmds(work: Path, stage: Demos, base: str) -> list[list[str]]:
     for i, out in enumerate(outs):
         if out.exists():
             continue  # a half written before (the demos CLI refuses an existing --out)
-        seed = str(stage.seed + 500 * i)
+        seed = str(stage.seed + stage.half_step * i)
         cmd = [*CLI, "demos", "--task", stage.task, "--episodes", str(n), "--seed", seed,
                "--start", stage.start, "--out", str(out), "--json"]  # fmt: skip
         if stage.start == "policy":
             policy = str(model(work, stage.policy)) if stage.policy else base
+            if stage.card:
+                give_card(Path(policy))
             cmd += ["--policy", policy, "--handover", *(f"{h:g}" for h in stage.handover)]
         cmds.append(cmd)
     return cmds
+
+
+def give_card(ckpt: Path) -> None:
+    """Write the shipped starter's async and sampling settings as `ckpt`'s card (if it has
+    none), so that `demos --start policy` drives it at them."""
+    card = ckpt / "card.json"
+    if not card.is_file():
+        shipped = json.loads(SHIPPED_CARD.read_text())
+        card.write_text(json.dumps({k: shipped[k] for k in ("async", "sampling")}, indent=1))
 
 
 def train_cmd(work: Path, stage: Train, base: str) -> list[str]:
