@@ -15,10 +15,13 @@ episode ends in one of:
 
 It also reports the top cube's final xy offset from the bottom one [mm] and the time it hovered
 [s]: ticks with the top cube above the release height (`HELD_DZ_M`) and within `NEAR_M` of the
-goal in xy. Prints a table and writes `results/<name>.json`:
+goal in xy. Prints a table and writes `results/<name>.json`; `--plot FILE...` instead draws
+the outcomes of result files already written as one bar each, into `results/<name>.png`:
 
     .venv/bin/python benchmarks/stack_outcomes.py --policy starter --seed 5000 --episodes 50 \
         --name stack_outcomes_starter
+    .venv/bin/python benchmarks/stack_outcomes.py --name stack_outcomes \
+        --plot benchmarks/results/stack_outcomes_{previous,f1_old_labels,f1,starter}.json
 """
 
 from __future__ import annotations
@@ -42,6 +45,37 @@ RESULTS = ROOT / "benchmarks" / "results"
 HELD_DZ_M = 0.035  # [m] top above bottom centre: over a resting stack (0.025) and its release
 NEAR_M = 0.03  # [m] xy offset from the bottom cube that counts as "over the goal"
 KINDS = ("stacked", "held above", "on it, off centre", "elsewhere", "never lifted")
+COLOURS = ("tab:green", "tab:red", "tab:orange", "tab:gray", "lightgray")  # one per kind
+
+
+def plot(files: list[Path], path: Path) -> None:
+    """One horizontal bar per policy in `files` (written by this script), split by outcome."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    bars = [(label, p["kinds"]) for f in files
+            for label, p in json.loads(f.read_text())["policies"].items()]  # fmt: skip
+    fig, ax = plt.subplots(figsize=(7, 0.6 * len(bars) + 1.4))
+    for i, (_, kinds) in enumerate(bars):
+        left = 0
+        for kind, colour in zip(KINDS, COLOURS, strict=True):
+            n = kinds.get(kind, 0)
+            ax.barh(i, n, left=left, color=colour, label=kind if i == 0 else None)
+            if n:
+                ax.text(left + n / 2, i, str(n), ha="center", va="center", fontsize=8)
+            left += n
+    ax.set_yticks(range(len(bars)), [label for label, _ in bars])
+    ax.invert_yaxis()
+    ax.set_xlabel("episodes")
+    first = json.loads(files[0].read_text())
+    seeds = f"seeds {first['seed']}-{first['seed'] + first['episodes'] - 1}"
+    ax.set_title(f"how {first['task']} episodes end ({seeds})", fontsize=9)
+    ax.legend(ncol=3, fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.35))
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def trace_episode(env, task, policy, seed: int, settings: dict) -> dict:
@@ -93,7 +127,12 @@ def main() -> None:
     ap.add_argument("--noise-scale", type=float, help="default: the card's, else 1")
     ap.add_argument("--inference", default="stock")
     ap.add_argument("--name", default="stack_outcomes")
+    ap.add_argument("--plot", type=Path, nargs="+", metavar="FILE", help="only plot these")
     args = ap.parse_args()
+    if args.plot:
+        plot(args.plot, RESULTS / f"{args.name}.png")
+        print(f"wrote {RESULTS / f'{args.name}.png'}")
+        return
 
     import torch
 
