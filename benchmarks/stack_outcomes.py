@@ -134,39 +134,38 @@ def main() -> None:
         print(f"wrote {RESULTS / f'{args.name}.png'}")
         return
 
-    import torch
-
     from app.runtime.policies import load_policy
     from policy.runtime.controller import AsyncConfig, recommended_async
+    from policy.runtime.threads import torch_threads
     from scenes.env import TabletopEnv
     from scenes.tasks import Stack, TaskSpec
 
-    torch.set_num_threads(1)  # eval's default: outcomes depend on the thread count
     task = TaskSpec.parse(args.task).build()
     if not isinstance(task, Stack):
         ap.error(f"--task must be a stack task, got {args.task!r}")
     env = TabletopEnv()
     out: dict = {"task": args.task, "seed": args.seed, "episodes": args.episodes, "policies": {}}
-    for spec in args.policy:
-        label, _, path = spec.rpartition("=")
-        label, path = (label or path), path
-        policy = load_policy(path, env.model, inference=args.inference, wait=True,
-                             say=lambda text: print(text, file=sys.stderr))  # fmt: skip
-        card = recommended_async(policy) or AsyncConfig()
-        settings = {
-            "threshold": card.threshold if args.threshold is None else args.threshold,
-            "aggregate": card.aggregate if args.aggregate is None else args.aggregate,
-        }
-        if args.noise_scale is not None:
-            policy.noise_scale = args.noise_scale
-        rows = [
-            trace_episode(env, task, policy, s, settings)
-            for s in tqdm(range(args.seed, args.seed + args.episodes), desc=label, unit="ep")
-        ]
-        out["policies"][label] = {
-            "path": path, **settings, "noise_scale": getattr(policy, "noise_scale", None),
-            "kinds": dict(Counter(r["kind"] for r in rows)), "episodes": rows,
-        }  # fmt: skip
+    with torch_threads(1):  # eval's default: outcomes depend on the thread count
+        for spec in args.policy:
+            label, _, path = spec.rpartition("=")
+            label, path = (label or path), path
+            policy = load_policy(path, env.model, inference=args.inference, wait=True,
+                                 say=lambda text: print(text, file=sys.stderr))  # fmt: skip
+            card = recommended_async(policy) or AsyncConfig()
+            settings = {
+                "threshold": card.threshold if args.threshold is None else args.threshold,
+                "aggregate": card.aggregate if args.aggregate is None else args.aggregate,
+            }
+            if args.noise_scale is not None:
+                policy.noise_scale = args.noise_scale
+            rows = [
+                trace_episode(env, task, policy, s, settings)
+                for s in tqdm(range(args.seed, args.seed + args.episodes), desc=label, unit="ep")
+            ]
+            out["policies"][label] = {
+                "path": path, **settings, "noise_scale": getattr(policy, "noise_scale", None),
+                "kinds": dict(Counter(r["kind"] for r in rows)), "episodes": rows,
+            }  # fmt: skip
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / f"{args.name}.json").write_text(json.dumps(out, indent=1))
     print(f"| policy | {' | '.join(KINDS)} | held above: median offset [mm] | median hover [s] |")

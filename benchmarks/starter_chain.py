@@ -54,7 +54,8 @@ STACK = "stack(red,blue)"
 @dataclass(frozen=True)
 class Demos:
     """`episodes` demos of `task` as two halves (`name`_a, `name`_b from `seed`, `seed` +
-    500), from `start`; with `start="policy"`, the stage `policy` drives for `handover` s."""
+    `half_step`), from `start`; with `start="policy"`, the stage `policy` drives for
+    `handover` s (at the shipped card's settings with `card`, else at `demos`' defaults)."""
 
     name: str
     task: str
@@ -64,8 +65,8 @@ class Demos:
     policy: str | None = None
     handover: tuple[float, float] = (1.0, 8.0)
     halves: bool = True
-    half_step: int = 500  # the second half's first seed is `seed` + this
-    card: bool = False  # the driving policy at the shipped card's async and noise settings
+    half_step: int = 500
+    card: bool = False
 
 
 @dataclass(frozen=True)

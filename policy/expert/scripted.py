@@ -76,9 +76,9 @@ class ExpertConfig:
     near_tol: float = 0.006  # [m] "already there"
     #: [m] carrying a cube this close (xy) to above its goal, and above it: descend at once,
     #: correcting the offset on the way down, rather than first moving over the goal and
-    #: stopping. A learned policy hovers a few mm off the goal; labelled "move over, stop,
-    #: then descend", its every chunk starts with a move it cannot resolve and it never gets
-    #: to the descent (benchmarks/README.md, fifteenth session).
+    #: stopping. A learned policy hovers a few mm off the goal; DAgger demos from there
+    #: labelled "move over, stop, then descend" taught it to keep hovering (37 of 50 stack
+    #: episodes; benchmarks/README.md, fifteenth session).
     descend_tol: float = 0.025
     lift_clear_tol: float = 0.02  # [m] xy this far off the cube and low: lift before moving
     #: [rad] (6 joints) a plan passing this close to the last queued action continues it.
@@ -362,8 +362,8 @@ class ScriptedExpert:
         carry = tcp_goal.copy()
         carry[2] = max(cfg.carry_height, tcp_goal[2] + 0.02)
         off = float(np.linalg.norm(tcp[:2] - carry[:2]))
-        funnel = off <= cfg.descend_tol and tcp[2] > tcp_goal[2]
-        far = off > cfg.near_tol and not funnel
+        descend_now = off <= cfg.descend_tol and tcp[2] > tcp_goal[2]
+        far = off > cfg.near_tol and not descend_now
         if tcp[2] < carry[2] - 0.015 and far:
             self._move_to(path, tcp + [0, 0, carry[2] - tcp[2]], None, stop=False)
         if far:
