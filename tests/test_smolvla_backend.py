@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import shutil
 import threading
 import time
@@ -225,6 +226,26 @@ def test_a_failing_fast_path_stays_stock_and_says_why(
     assert status.startswith("stock (fast path failed: [expert_cache]"), status
     assert "fused_kv_cache" in status
     assert any("stock serves" in r.getMessage() for r in caplog.records)
+    assert backend.fast.policy is backend.policy
+    assert backend.infer(_obs()).actions.shape == (50, 6)
+
+
+@needs_packed_linear
+def test_a_fast_path_off_stock_is_refused_in_one_short_line(
+    tiny_ckpt: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """With no tolerance, bf16's small error is a refusal: the Policy panel's status line says
+    by how much, in one short line without the exception's name, and stock serves."""
+    from policy.smolvla.fast import switch
+
+    monkeypatch.setattr(switch, "VERIFY_TOL", 0.0)
+    backend = SmolVLABackend.load(tiny_ckpt)
+    assert not backend.fast.wait(timeout=120)
+    status = backend.speed_status()
+    assert re.fullmatch(
+        r"stock \(fast path failed: \d+\.\d\d% off stock on the warm-up batch, over 0%\)", status
+    ), status
+    assert backend.fast.rel_error is not None and backend.fast.rel_error > 0
     assert backend.fast.policy is backend.policy
     assert backend.infer(_obs()).actions.shape == (50, 6)
 

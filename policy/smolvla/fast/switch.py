@@ -37,6 +37,10 @@ VERIFY_TOL: Final = 0.01  # max rel. error of an equivalent preset vs stock on t
 _REASON_CHARS: Final = 160  # how much of a failure reason `status()` shows
 
 
+class FastPathMismatch(RuntimeError):
+    """The fast copy's chunk is off stock's by more than `VERIFY_TOL` on the warm-up batch."""
+
+
 class FastSwitch:
     """Which policy serves: stock until the fast path is built, warm and checked.
 
@@ -150,6 +154,9 @@ class FastSwitch:
             self._check(handle, batch)
             for chooser in handle.thread_choosers:
                 chooser.reset()  # warm-up times include set-up and the stock check's contention
+        except FastPathMismatch as e:  # a measured refusal, not a bug: no traceback
+            self._fail(str(e))
+            return
         except Exception as e:  # noqa: BLE001 - reported (warning, log, status); stock serves
             log.exception("smolvla fast path %s failed; stock serves", self.preset.name)
             self._fail(f"{type(e).__name__}: {e}")
@@ -180,9 +187,8 @@ class FastSwitch:
             stock = self.stock.predict_action_chunk(dict(batch), noise=noise.clone())
         self.rel_error = sf.relative_error(fast, stock)
         if not self.rel_error <= VERIFY_TOL:
-            raise RuntimeError(
-                f"the fast path disagrees with stock: {self.rel_error:.2%} rel. error "
-                f"> {VERIFY_TOL:.0%} on the warm-up batch"
+            raise FastPathMismatch(
+                f"{self.rel_error:.2%} off stock on the warm-up batch, over {VERIFY_TOL:.0%}"
             )
 
     def _fail(self, reason: str) -> None:
