@@ -6,6 +6,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from policy.expert.grasp import quat_yaw
 from policy.expert.instructions import InstructionError
 from policy.expert.scripted import ExpertConfig, ScriptedExpert
 from policy.types import ActionChunk, Observation
@@ -199,6 +200,31 @@ def test_a_cube_held_just_off_its_goal_goes_down_at_once(env: TabletopEnv) -> No
                     env.step(action)
             assert task.success(env)
     assert drops[ExpertConfig().descend_tol] > 0.015 > 0.008 > drops[0.0], drops
+
+
+def test_a_stack_carries_the_cube_without_turning_it(env: TabletopEnv) -> None:
+    """On stack seed 0 the red cube sits 29 deg (mod 90) off the blue one's yaw. The expert
+    carries it as it was lifted (its yaw turns under 3 deg from lift to stacked) and stacks
+    it; with `align_stack_yaw` it turns it by the 29 deg instead, the wrist swing a learned
+    policy could not follow."""
+    task = make_task("stack", "red", "blue")
+    turned = {}
+    for align in (False, True):
+        expert = ScriptedExpert(env.model, ExpertConfig(align_stack_yaw=align))
+        env.reset(0)
+        task.initialize_episode(env, np.random.default_rng(0))
+        z0, lift_yaw = env.cube_pos("red")[2], None
+        while env.tick < task.time_limit_s * CONTROL_HZ and not task.success(env):
+            for action in expert.infer(_observe(env, task.default_instruction)).actions:
+                env.step(action)
+                if lift_yaw is None and env.cube_pos("red")[2] > z0 + 0.01:
+                    lift_yaw = quat_yaw(env.snapshot().cubes["red"][3:])
+                if task.success(env):
+                    break
+        assert task.success(env), f"align_stack_yaw={align}: not stacked"
+        turn = quat_yaw(env.snapshot().cubes["red"][3:]) - lift_yaw
+        turned[align] = abs(np.degrees(np.arctan2(np.sin(turn), np.cos(turn))))
+    assert turned[False] < 3.0 and turned[True] > 15.0, turned
 
 
 ASYNC_CASES = [

@@ -40,6 +40,7 @@ JAW_CLEARANCE: Final = 0.035  # [m] the open moving jaw wants this much room fro
 BIN_DROP_HEIGHT: Final = 0.02  # [m] release height of a cube above the bin's walls
 STACK_GAP: Final = 0.003  # [m] release gap above the bottom cube
 ZONE_DROP_GAP: Final = 0.004  # [m] release gap above a sorting zone
+MAX_WRIST_TURN: Final = 0.75 * np.pi  # [rad] wrist roll off centre the arm does comfortably
 
 
 def wrap(a: float) -> float:
@@ -79,15 +80,26 @@ def cube_in_hand(tcp: np.ndarray, R: np.ndarray, cube_pos: np.ndarray) -> bool:
     return bool(np.linalg.norm(R.T @ (cube_pos - tcp) - GRASP_IN_TCP) < IN_HAND_TOL)
 
 
+def natural_yaw(pos: np.ndarray) -> float:
+    """The jaw yaw [rad] of the arm reaching fingers-down to `pos` [m] with its wrist roll
+    centred: across the line from the base."""
+    return float(np.arctan2(pos[1], pos[0]) + np.pi / 2)
+
+
+def comfortable_yaw(pos: np.ndarray, yaw: float) -> bool:
+    """The wrist roll reaches jaw yaw `yaw` [rad] at `pos` [m] comfortably."""
+    return abs(wrap(yaw - natural_yaw(pos))) <= MAX_WRIST_TURN
+
+
 def grasp_yaw(pos: np.ndarray, cube_yaw: float, avoid: tuple[np.ndarray, ...] = ()) -> float:
     """The jaw yaw [rad] in {cube_yaw + k pi/2}: close to the arm's natural yaw at `pos`,
     with the open moving jaw kept clear of the bin walls and of the points in `avoid`."""
-    natural = np.arctan2(pos[1], pos[0]) + np.pi / 2
+    natural = natural_yaw(pos)
     best, best_cost = natural, np.inf
     for k in range(-3, 4):
         yaw = cube_yaw + k * np.pi / 2
         turn = abs(wrap(yaw - natural))
-        if turn > 0.75 * np.pi:  # beyond what the wrist roll does comfortably
+        if not comfortable_yaw(pos, yaw):
             continue
         x_axis = np.array([np.cos(yaw), np.sin(yaw), 0.0])
         jaw_tip = pos[:2] - MOVING_JAW_REACH * x_axis[:2]  # the open moving jaw

@@ -26,6 +26,7 @@ from __future__ import annotations
 import threading
 import time
 from dataclasses import dataclass, replace
+from typing import Final, Literal
 
 import mujoco
 import numpy as np
@@ -41,6 +42,7 @@ from policy.expert.grasp import (
     GRIP_STALL,
     JAW_UNITS_PER_TICK,
     RELEASE_TOL,
+    comfortable_yaw,
     cube_in_hand,
     grasp_yaw,
     in_bin,
@@ -58,7 +60,9 @@ from scenes.tabletop import (
     CONTROL_HZ,
     CUBE_HALF,
 )
-from scenes.tasks import PickPlace, Task
+from scenes.tasks import PickPlace, Stack, Task
+
+KEEP_YAW: Final = "keep"  # `_place`'s yaw rule: carry with the wrist's yaw as it is
 
 
 @dataclass(frozen=True)
@@ -80,6 +84,14 @@ class ExpertConfig:
     #: labelled "move over, stop, then descend" taught it to keep hovering (37 of 50 stack
     #: episodes; benchmarks/README.md, fifteenth session).
     descend_tol: float = 0.025
+    #: Turn a cube to its stack partner's yaw (mod 90 deg) on the way, instead of carrying it
+    #: with the wrist's yaw kept. Aligning asks for up to 45 deg of wrist roll either way, and
+    #: the way flips where the two yaws differ by 45 deg: a learned policy, which barely sees a
+    #: cube's yaw at 64 px, averaged the two and swung the wrist above the goal (of the
+    #: starter's 23 stack episodes held above the goal, 19 had a partner yawed 15-45 deg off
+    #: the arm's natural yaw; benchmarks/README.md, sixteenth session). A stack succeeds at any
+    #: relative yaw.
+    align_stack_yaw: bool = False
     lift_clear_tol: float = 0.02  # [m] xy this far off the cube and low: lift before moving
     #: [rad] (6 joints) a plan passing this close to the last queued action continues it.
     continue_tol: float = 0.1
@@ -222,7 +234,7 @@ class ScriptedExpert:
         if in_hand and grip >= GRIP_HELD and np.linalg.norm(cube[:3] - goal) < RELEASE_TOL:
             self._release(path, tcp, retreat)  # half open at the goal: keep opening
         elif in_hand and grip < GRIP_HELD:
-            self._place(path, goal, goal_yaw, cube, tcp, R, retreat)
+            self._place(path, goal, self._goal_yaw(task, goal_yaw), cube, tcp, R, retreat)
         elif isinstance(task, PickPlace) and in_bin(cube[:2]):
             self._back_off(path, tcp)  # let go above the bin: wait while it drops in
             return path, False
@@ -265,7 +277,14 @@ class ScriptedExpert:
         tcp, R = self.ik.forward(path.q)
         in_hand = np.r_[tcp + R @ GRASP_IN_TCP, cube[3:]]  # (7,) where the grasp holds it
         goal, goal_yaw = release_goal(task, color, cubes)
-        self._place(path, goal, goal_yaw, in_hand, tcp, R, retreat)
+        self._place(path, goal, self._goal_yaw(task, goal_yaw), in_hand, tcp, R, retreat)
+
+    def _goal_yaw(self, task: Task, goal_yaw: float | None) -> float | Literal["keep"] | None:
+        """`_place`'s yaw rule: the goal's yaw, None (any jaw yaw near the natural one) or
+        KEEP_YAW (the wrist's yaw as it is: a stack that does not align)."""
+        if isinstance(task, Stack) and not self.config.align_stack_yaw:
+            return KEEP_YAW
+        return goal_yaw
 
     # ---- planning: the phases ----------------------------------------------------------------
     def _jaw(self, path: JointPath, grip: float, grip_now: float, extra_ticks: int) -> None:
@@ -340,13 +359,15 @@ class ScriptedExpert:
         self,
         path: JointPath,
         goal: np.ndarray,
-        goal_yaw: float | None,
+        goal_yaw: float | Literal["keep"] | None,
         cube: np.ndarray,
         tcp: np.ndarray,
         R: np.ndarray,
         retreat: bool,
     ) -> None:
-        """Lift and carry the cube (squeezing) above `goal`, down, open, (`retreat`) rise."""
+        """Lift and carry the cube (squeezing) above `goal`, down, open, (`retreat`) rise.
+        `goal_yaw` [rad]: turn the cube to it (mod 90 deg); None: any jaw yaw near the arm's
+        natural one; KEEP_YAW: the wrist's yaw as it is, where that is comfortable."""
         cfg = self.config
         path.q = self._with_grip(path.q, GRIP_CLOSED)  # keep squeezing while carrying
         # Keep the cube where it is in the hand: the cube offset in the TCP frame.
@@ -354,8 +375,12 @@ class ScriptedExpert:
         cube_yaw = quat_yaw(cube[3:])
         tcp_yaw = np.arctan2(R[1, 0], R[0, 0])
         rel = cube_yaw - tcp_yaw  # cube yaw in the hand
-        want = goal_yaw - rel if goal_yaw is not None else tcp_yaw
-        yaw = grasp_yaw(goal, want)
+        if goal_yaw == KEEP_YAW and comfortable_yaw(goal, tcp_yaw):
+            yaw = tcp_yaw
+        elif isinstance(goal_yaw, float):
+            yaw = grasp_yaw(goal, goal_yaw - rel)
+        else:
+            yaw = grasp_yaw(goal, tcp_yaw)
         quat = fingers_down_quat(yaw)
         R_goal = rot_down(yaw)
         tcp_goal = goal - R_goal @ off_tcp
