@@ -16,12 +16,17 @@ episode ends in one of:
 It also reports the top cube's final xy offset from the bottom one [mm] and the time it hovered
 [s]: ticks with the top cube above the release height (`HELD_DZ_M`) and within `NEAR_M` of the
 goal in xy. Prints a table and writes `results/<name>.json`; `--plot FILE...` instead draws
-the outcomes of result files already written as one bar each, into `results/<name>.png`:
+the outcomes of result files already written as one bar each, into `results/<name>.png`;
+`--by-yaw FILE...` prints their outcomes by how far the bottom cube's yaw starts from the arm's
+natural jaw yaw over it (mod 90 deg, `partner_yaw_deg`): the wrist turn an expert that aligns
+the two cubes asks for.
 
     .venv/bin/python benchmarks/stack_outcomes.py --policy starter --seed 5000 --episodes 50 \
         --name stack_outcomes_starter
     .venv/bin/python benchmarks/stack_outcomes.py --name stack_outcomes \
         --plot benchmarks/results/stack_outcomes_{previous,f1_old_labels,f1,starter}.json
+    .venv/bin/python benchmarks/stack_outcomes.py \
+        --by-yaw benchmarks/results/stack_outcomes_starter.json
 """
 
 from __future__ import annotations
@@ -78,6 +83,40 @@ def plot(files: list[Path], path: Path) -> None:
     plt.close(fig)
 
 
+YAW_BINS = ((0, 15), (15, 30), (30, 45))  # [deg] of `partner_yaw_deg`
+
+
+def partner_yaw_deg(env, task, seed: int) -> float:
+    """|bottom cube's yaw - the arm's natural jaw yaw at it| mod 90 [deg] at `seed`'s start."""
+    from policy.expert.grasp import natural_yaw, quat_yaw
+
+    env.reset(seed)
+    task.initialize_episode(env, np.random.default_rng(seed))
+    bottom = env.snapshot().cubes[task.bottom]
+    d = np.degrees(quat_yaw(bottom[3:]) - natural_yaw(bottom[:3]))
+    return float(abs((d + 45) % 90 - 45))
+
+
+def by_yaw(files: list[Path]) -> None:
+    """Print each result file's outcomes by `partner_yaw_deg` bin."""
+    from scenes.env import TabletopEnv
+    from scenes.tasks import TaskSpec
+
+    env = TabletopEnv()
+    print("| policy | partner yaw [deg] | episodes | " + " | ".join(KINDS) + " |")
+    print("|---|---|---|" + "---|" * len(KINDS))
+    for f in files:
+        result = json.loads(f.read_text())
+        task = TaskSpec.parse(result["task"]).build()
+        for label, p in result["policies"].items():
+            yaws = {r["seed"]: partner_yaw_deg(env, task, r["seed"]) for r in p["episodes"]}
+            for lo, hi in YAW_BINS:
+                rows = [r for r in p["episodes"] if lo <= yaws[r["seed"]] < hi]
+                kinds = Counter(r["kind"] for r in rows)
+                counts = " | ".join(str(kinds.get(k, 0)) for k in KINDS)
+                print(f"| {label} | {lo}-{hi} | {len(rows)} | {counts} |")
+
+
 def trace_episode(env, task, policy, seed: int, settings: dict) -> dict:
     """One episode's outcome kind, final offset [mm] and hover time [s]."""
     from app.runtime.rollout import run_episode
@@ -128,7 +167,12 @@ def main() -> None:
     ap.add_argument("--inference", default="stock")
     ap.add_argument("--name", default="stack_outcomes")
     ap.add_argument("--plot", type=Path, nargs="+", metavar="FILE", help="only plot these")
+    ap.add_argument("--by-yaw", type=Path, nargs="+", metavar="FILE",
+                    help="only print these files' outcomes by partner yaw")  # fmt: skip
     args = ap.parse_args()
+    if args.by_yaw:
+        by_yaw(args.by_yaw)
+        return
     if args.plot:
         plot(args.plot, RESULTS / f"{args.name}.png")
         print(f"wrote {RESULTS / f'{args.name}.png'}")
