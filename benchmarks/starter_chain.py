@@ -21,13 +21,19 @@ The stages, in order (`STAGES`; each finetune starts from the stage before):
    near above its goal (`ExpertConfig.descend_tol`, fifteenth session), each policy driving
    at the shipped card's settings; each round trains on the `pick_place` demos, the 120 stack
    demos from home and these rounds' demos only: the earlier rounds' labels ("move over the
-   goal, stop, then descend") kept the policy hovering.
+   goal, stop, then descend") kept the policy hovering;
+9. `k1`, `k2`: two more DAgger rounds, whose expert carries a stacked cube with the wrist's
+   yaw kept instead of turning it to the bottom cube's (`ExpertConfig.align_stack_yaw`,
+   sixteenth session), with 120 new stack demos from home (`keep`, the seeds of `stack`); the
+   second half of each round hands over late (4-10 s), where the policy hovers; each trains on
+   the `pick_place` demos and these demos only (every earlier stack demo turns the cube).
 
-The stages before `f1` were recorded by the expert before its descend rule (a rebuild records
-them with today's expert, and the chain's checkpoints drive its DAgger rounds without a card,
-at `demos`' defaults, as the shipped runs did). The last stage's last checkpoint is the
+The stages before `f1` were recorded by the expert before its descend rule, and those before
+`keep` by one that turned a stacked cube (a rebuild records them all with today's expert, so
+its `stack` and `keep` are the same demos; the chain's checkpoints before `f1` drive their
+DAgger rounds without a card, at `demos`' defaults, as the shipped runs did). The last stage's last checkpoint is the
 starter (`policy/smolvla/starter_model`, after its card is written from `eval`s). Stage wall
-times are written to `WORK/times.json`. About 3.7 h of this 2-core machine from the first
+times are written to `WORK/times.json`. About 4.6 h of this 2-core machine from the first
 starter (an AVX-512 EPYC; earlier VMs were 2x slower).
 
     .venv/bin/python benchmarks/starter_chain.py --base FIRST_STARTER --work benchmarks/out/chain
@@ -55,7 +61,8 @@ STACK = "stack(red,blue)"
 class Demos:
     """`episodes` demos of `task` as two halves (`name`_a, `name`_b from `seed`, `seed` +
     `half_step`), from `start`; with `start="policy"`, the stage `policy` drives for
-    `handover` s (at the shipped card's settings with `card`, else at `demos`' defaults)."""
+    `handover` s (the second half for `late` s where given), at the shipped card's settings
+    with `card`, else at `demos`' defaults."""
 
     name: str
     task: str
@@ -67,6 +74,7 @@ class Demos:
     halves: bool = True
     half_step: int = 500
     card: bool = False
+    late: tuple[float, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -108,6 +116,11 @@ STAGES: tuple[Demos | Train, ...] = (
     Train("f1", "r5", (*PICK_DATA, "stack", "fun1"), 3000, 3e-4),
     Demos("fun2", STACK, 60, 20200, "policy", "f1", half_step=100, card=True),
     Train("f2", "f1", (*PICK_DATA, "stack", "fun1", "fun2"), 3000, 3e-4),
+    Demos("keep", STACK, 120, 4000),
+    Demos("kf1", STACK, 60, 21000, "policy", "f2", half_step=100, card=True, late=(4.0, 10.0)),
+    Train("k1", "f2", (*PICK_DATA, "keep", "kf1"), 3000, 3e-4),
+    Demos("kf2", STACK, 60, 21200, "policy", "k1", half_step=100, card=True, late=(4.0, 10.0)),
+    Train("k2", "k1", (*PICK_DATA, "keep", "kf1", "kf2"), 3000, 3e-4),
 )
 SHIPPED_CARD = ROOT / "policy" / "smolvla" / "starter_model" / "card.json"
 
@@ -151,7 +164,8 @@ def demos_cmds(work: Path, stage: Demos, base: str) -> list[list[str]]:
             policy = str(model(work, stage.policy)) if stage.policy else base
             if stage.card:
                 give_card(Path(policy))
-            cmd += ["--policy", policy, "--handover", *(f"{h:g}" for h in stage.handover)]
+            handover = stage.late if stage.late and i == 1 else stage.handover
+            cmd += ["--policy", policy, "--handover", *(f"{h:g}" for h in handover)]
         cmds.append(cmd)
     return cmds
 
