@@ -87,10 +87,11 @@ class ExpertConfig:
     #: Turn a cube to its stack partner's yaw (mod 90 deg) on the way, instead of carrying it
     #: with the wrist's yaw kept. Aligning asks for up to 45 deg of wrist roll either way, and
     #: the way flips where the two yaws differ by 45 deg: a learned policy, which barely sees a
-    #: cube's yaw at 64 px, averaged the two and swung the wrist above the goal (of the
-    #: starter's 23 stack episodes held above the goal, 19 had a partner yawed 15-45 deg off
-    #: the arm's natural yaw; benchmarks/README.md, sixteenth session). A stack succeeds at any
-    #: relative yaw.
+    #: cube's yaw at 128 px, averaged the two and swung the wrist above the goal (of the
+    #: fifteenth session's starter's 23 stack episodes held above the goal, 19 had a partner
+    #: yawed 15-45 deg off the arm's natural yaw; two DAgger rounds without aligning took it
+    #: from 20 to 28 of 50 stacks, none held above; benchmarks/README.md, sixteenth session).
+    #: A stack succeeds at any relative yaw.
     align_stack_yaw: bool = False
     lift_clear_tol: float = 0.02  # [m] xy this far off the cube and low: lift before moving
     #: [rad] (6 joints) a plan passing this close to the last queued action continues it.
