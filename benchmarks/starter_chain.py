@@ -31,10 +31,10 @@ The stages, in order (`STAGES`; each finetune starts from the stage before):
 The stages before `f1` were recorded by the expert before its descend rule, and those before
 `keep` by one that turned a stacked cube (a rebuild records them all with today's expert, so
 its `stack` and `keep` are the same demos; the chain's checkpoints before `f1` drive their
-DAgger rounds without a card, at `demos`' defaults, as the shipped runs did). The last stage's last checkpoint is the
-starter (`policy/smolvla/starter_model`, after its card is written from `eval`s). Stage wall
-times are written to `WORK/times.json`. About 4.6 h of this 2-core machine from the first
-starter (an AVX-512 EPYC; earlier VMs were 2x slower).
+DAgger rounds without a card, at `demos`' defaults, as the shipped runs did). The last
+stage's last checkpoint is the starter (`policy/smolvla/starter_model`, after its card is
+written from `eval`s). Stage wall times are written to `WORK/times.json`. About 4.6 h of this
+2-core machine from the first starter (an AVX-512 EPYC; earlier VMs were 2x slower).
 
     .venv/bin/python benchmarks/starter_chain.py --base FIRST_STARTER --work benchmarks/out/chain
 """
