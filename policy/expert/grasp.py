@@ -4,7 +4,7 @@ angles [rad]."""
 
 from __future__ import annotations
 
-from typing import Final
+from typing import Final, Literal
 
 import mujoco
 import numpy as np
@@ -41,6 +41,7 @@ BIN_DROP_HEIGHT: Final = 0.02  # [m] release height of a cube above the bin's wa
 STACK_GAP: Final = 0.003  # [m] release gap above the bottom cube
 ZONE_DROP_GAP: Final = 0.004  # [m] release gap above a sorting zone
 MAX_WRIST_TURN: Final = 0.75 * np.pi  # [rad] wrist roll off centre the arm does comfortably
+KEEP_YAW: Final = "keep"  # `release_goal`'s yaw rule: carry with the wrist's yaw as it is
 
 
 def wrap(a: float) -> float:
@@ -113,14 +114,17 @@ def grasp_yaw(pos: np.ndarray, cube_yaw: float, avoid: tuple[np.ndarray, ...] = 
 
 
 def release_goal(
-    task: Task, color: str, cubes: dict[str, np.ndarray]
-) -> tuple[np.ndarray, float | None]:
-    """Where to release cube `color`: its centre [m], and the yaw to align it with [rad]."""
+    task: Task, color: str, cubes: dict[str, np.ndarray], align_stack_yaw: bool = False
+) -> tuple[np.ndarray, float | Literal["keep"] | None]:
+    """Where to release cube `color`: its centre [m], and its yaw rule: the yaw to align it
+    with [rad], None (any jaw yaw near the arm's natural one) or KEEP_YAW (the wrist's yaw as
+    it is; a stack unless `align_stack_yaw`, which turns it to the bottom cube's)."""
     if isinstance(task, PickPlace):
         return np.array([*BIN_POS, BIN_WALL_HEIGHT + CUBE_HALF + BIN_DROP_HEIGHT]), None
     if isinstance(task, Stack):
         b = cubes[task.bottom]
-        return b[:3] + [0, 0, 2 * CUBE_HALF + STACK_GAP], quat_yaw(b[3:])
+        yaw = quat_yaw(b[3:]) if align_stack_yaw else KEEP_YAW
+        return b[:3] + [0, 0, 2 * CUBE_HALF + STACK_GAP], yaw
     if isinstance(task, Sort):
         zone = np.asarray(ZONE_POS[color])
         # Aim a little inside the zone towards the base: the far zone is at the edge of
@@ -133,6 +137,7 @@ def release_goal(
 __all__ = [
     "grasp_yaw",
     "cube_in_hand",
+    "KEEP_YAW",
     "release_goal",
     "GRIP_OPEN",
     "MOVING_JAW_REACH",

@@ -26,7 +26,7 @@ from __future__ import annotations
 import threading
 import time
 from dataclasses import dataclass, replace
-from typing import Final, Literal
+from typing import Literal
 
 import mujoco
 import numpy as np
@@ -41,6 +41,7 @@ from policy.expert.grasp import (
     GRIP_SHUT,
     GRIP_STALL,
     JAW_UNITS_PER_TICK,
+    KEEP_YAW,
     RELEASE_TOL,
     comfortable_yaw,
     cube_in_hand,
@@ -60,9 +61,7 @@ from scenes.tabletop import (
     CONTROL_HZ,
     CUBE_HALF,
 )
-from scenes.tasks import PickPlace, Stack, Task
-
-KEEP_YAW: Final = "keep"  # `_place`'s yaw rule: carry with the wrist's yaw as it is
+from scenes.tasks import PickPlace, Task
 
 
 @dataclass(frozen=True)
@@ -229,13 +228,13 @@ class ScriptedExpert:
             return path, tcp[2] >= cfg.carry_height - cfg.carry_slack
         cube = cubes[color]
         in_hand = cube_in_hand(tcp, R, cube[:3]) and GRIP_SHUT < grip < GRIP_EMPTY_OPEN
-        goal, goal_yaw = release_goal(task, color, cubes)
+        goal, goal_yaw = release_goal(task, color, cubes, cfg.align_stack_yaw)
         pending = [c for c in task.colors if c != color and not task.placed(c, cubes)]
         retreat = not pending  # else the next pick lifts straight up out of the release
         if in_hand and grip >= GRIP_HELD and np.linalg.norm(cube[:3] - goal) < RELEASE_TOL:
             self._release(path, tcp, retreat)  # half open at the goal: keep opening
         elif in_hand and grip < GRIP_HELD:
-            self._place(path, goal, self._goal_yaw(task, goal_yaw), cube, tcp, R, retreat)
+            self._place(path, goal, goal_yaw, cube, tcp, R, retreat)
         elif isinstance(task, PickPlace) and in_bin(cube[:2]):
             self._back_off(path, tcp)  # let go above the bin: wait while it drops in
             return path, False
@@ -277,15 +276,8 @@ class ScriptedExpert:
             return
         tcp, R = self.ik.forward(path.q)
         in_hand = np.r_[tcp + R @ GRASP_IN_TCP, cube[3:]]  # (7,) where the grasp holds it
-        goal, goal_yaw = release_goal(task, color, cubes)
-        self._place(path, goal, self._goal_yaw(task, goal_yaw), in_hand, tcp, R, retreat)
-
-    def _goal_yaw(self, task: Task, goal_yaw: float | None) -> float | Literal["keep"] | None:
-        """`_place`'s yaw rule: the goal's yaw, None (any jaw yaw near the natural one) or
-        KEEP_YAW (the wrist's yaw as it is: a stack that does not align)."""
-        if isinstance(task, Stack) and not self.config.align_stack_yaw:
-            return KEEP_YAW
-        return goal_yaw
+        goal, goal_yaw = release_goal(task, color, cubes, self.config.align_stack_yaw)
+        self._place(path, goal, goal_yaw, in_hand, tcp, R, retreat)
 
     # ---- planning: the phases ----------------------------------------------------------------
     def _jaw(self, path: JointPath, grip: float, grip_now: float, extra_ticks: int) -> None:
