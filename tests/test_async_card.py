@@ -146,5 +146,9 @@ def test_the_playground_starts_with_the_policys_settings_and_shows_a_swap(
         panel.refresh()  # the widgets show the settings the swapped-in policy brought
         assert (panel.g_slider.value, panel.agg.value) == (0.9, "latest_only")
         assert app.runtime.controller.config == CARD_SETTINGS
+        assert "overlaps replaced" in panel.counters.content  # latest_only averages nothing
+        panel.agg.value = "weighted_average"  # as a user picks another aggregate
+        panel.refresh()
+        assert "overlaps aggregated" in panel.counters.content
     finally:
         app.stop()

@@ -60,6 +60,12 @@ class PathFK:
         return out
 
 
+def overlaps_label(aggregate: str) -> str:
+    """What the counters call the queued timesteps a new chunk overlapped: under
+    `latest_only` the new action replaces the queued one, every other function combines them."""
+    return "overlaps replaced" if aggregate == "latest_only" else "overlaps aggregated"
+
+
 def gauge_html(queue: int, chunk: int, g: float, state: str) -> str:
     """The queue gauge: actions left against the chunk size, with the refill line at g."""
     frac = min(1.0, queue / chunk) if chunk else 0.0
@@ -283,7 +289,7 @@ class PolicyPanel:
             noise = getattr(self.runtime.policy, "noise_scale", None)  # SmolVLA: its card's
             self.counters.content = (
                 f"chunks received **{st.chunks_received}** · latency mean **{lat}**, "
-                f"p95 **{p95}** · idle ticks **{st.idle_ticks}** · overlaps aggregated "
+                f"p95 **{p95}** · idle ticks **{st.idle_ticks}** · {overlaps_label(st.aggregate)} "
                 f"**{st.overlaps_aggregated}** · policy **{md_escape(self.runtime.policy.name)}**"
                 + (f" · inference: {md_escape(speed())}" if callable(speed) else "")
                 + (f" · noise scale {noise:g}" if isinstance(noise, float) else "")
