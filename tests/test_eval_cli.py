@@ -106,3 +106,31 @@ def test_grounding_counts_which_cube_was_lifted(capsys: pytest.CaptureFixture[st
                     instruction="put the blue cube in the bin")  # fmt: skip
     assert r.lifted == "blue" and not r.success
     assert _eval(capsys, "--task", "sort", "--episodes", "1")["grounding"] is None
+
+
+def test_eval_reports_the_cubes_placed_when_an_episode_ends(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """On `sort` a failure can still have placed some cubes: `eval` says how many."""
+    rc = main(["eval", "--task", "sort", "--episodes", "1", "--seed", "0"])
+    table = capsys.readouterr().out
+    assert rc == 0 and "cubes placed at the end: 3.00 of 3 on average" in table
+    s = _eval(capsys, "--task", "sort", "--episodes", "1", "--seed", "0")
+    assert s["cubes"] == 3 and s["mean_placed"] == 3.0 and s["successes"] == 1
+    assert sorted(s["per_episode"][0]["placed"]) == ["blue", "green", "red"]
+    # cut short, the expert has sorted some of the cubes only: a count between 0 and 3
+    from dataclasses import dataclass
+    from typing import ClassVar
+
+    from app.runtime.rollout import run_episode
+    from policy.expert.scripted import ScriptedExpert
+    from scenes.env import TabletopEnv
+    from scenes.tasks import Sort
+
+    @dataclass(frozen=True)
+    class ShortSort(Sort):
+        time_limit_s: ClassVar[float] = 5.0  # [s] the expert sorts in about 9 s
+
+    env = TabletopEnv()
+    r = run_episode(env, ShortSort(), ScriptedExpert(env.model), seed=0)
+    assert not r.success and 0 < len(r.placed) < 3 and r.placed[0] == "red"

@@ -25,7 +25,7 @@ from policy.types import ActionChunk, Observation, Policy
 from scenes.env import TabletopEnv
 from scenes.so100 import sim_to_so100, so100_limits
 from scenes.tabletop import HOME_QPOS
-from scenes.tasks import Task, TaskError, make_task
+from scenes.tasks import CubePoses, Task, TaskError, make_task
 
 PLUGIN = "lerobot_env_so100_tabletop"
 
@@ -169,6 +169,13 @@ class _Short:
     @property
     def default_instruction(self) -> str:
         return self.task.default_instruction
+
+    @property
+    def colors(self) -> tuple[str, ...]:
+        return self.task.colors
+
+    def placed(self, color: str, cubes: CubePoses) -> bool:
+        return self.task.placed(color, cubes)
 
     def initialize_episode(self, env: TabletopEnv, rng: np.random.Generator) -> None:
         self.task.initialize_episode(env, rng)

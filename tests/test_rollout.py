@@ -17,6 +17,7 @@ class PanTask:
     """Stand-in for a `scenes.tasks` task: succeed once the base has turned `goal_deg`."""
 
     default_instruction = "turn left"
+    colors: tuple[str, ...] = ()  # no cube to place
 
     def __init__(self, goal_deg: float = 20.0, time_limit_s: float = 4.0) -> None:
         self.goal_deg = goal_deg
@@ -25,6 +26,9 @@ class PanTask:
 
     def initialize_episode(self, env: TabletopEnv, rng: np.random.Generator) -> None:
         self.initialized_with.append(int(rng.integers(1 << 30)))
+
+    def placed(self, color: str, cubes: object) -> bool:
+        return False
 
     def success(self, env: TabletopEnv) -> bool:
         return bool(env.joints()[PAN] >= self.goal_deg)

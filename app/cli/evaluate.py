@@ -274,6 +274,8 @@ def _summary(args: argparse.Namespace, task: Any, results: list, videos: list) -
         "idle_ticks": int(sum(r.idle_ticks for r in results)),
         "mean_latency_s": _finite(float(np.mean(lat))) if lat else None,
         "grounding": grounding,
+        "cubes": len(task.colors),
+        "mean_placed": float(np.mean([len(r.placed) for r in results])),
         "per_episode": [
             {
                 "seed": r.seed,
@@ -287,6 +289,7 @@ def _summary(args: argparse.Namespace, task: Any, results: list, videos: list) -
                 "mean_latency_s": _finite(r.mean_latency_s),
                 "errors": r.errors,
                 "lifted": r.lifted,
+                "placed": list(r.placed),
                 "video": v,
             }
             for r, v in zip(results, videos, strict=True)
@@ -317,6 +320,8 @@ def _print_table(s: dict[str, Any]) -> None:
         f"success {s['successes']}/{s['episodes']} ({s['success_rate']:.0%}); "
         f"mean time to success {shown}; idle ticks {s['idle_ticks']}"
     )
+    if s["cubes"] > 1:  # e.g. sort: how far the failures got
+        print(f"cubes placed at the end: {s['mean_placed']:.2f} of {s['cubes']} on average")
     g = s["grounding"]
     if g is not None and g["lifted"]:
         print(f"grounding: lifted the instructed {g['instructed']} cube in {g['right']} of "

@@ -20,6 +20,7 @@ from policy.runtime.workers import InlineWorker
 from policy.types import Observation, Policy
 from scenes.env import TabletopEnv
 from scenes.tabletop import CONTROL_HZ, CUBE_COLORS
+from scenes.tasks import CubePoses, cube_poses
 
 LIFT_M: Final = 0.03  # [m] a cube this far above its start has been picked up (grounding)
 
@@ -32,6 +33,9 @@ class Task(Protocol):
 
     time_limit_s: float  # [s] of sim time
     default_instruction: str
+    colors: tuple[str, ...]  # the cubes the task is about
+
+    def placed(self, color: str, cubes: CubePoses) -> bool: ...
 
     def initialize_episode(self, env: TabletopEnv, rng: np.random.Generator) -> None: ...
 
@@ -53,6 +57,7 @@ class EpisodeResult:
     mean_latency_s: float  # [s] sim-time latency of the chunks (nan if none arrived)
     errors: int  # policy errors (each stops the run: the arm holds until the time limit)
     lifted: str | None = None  # the first cube raised LIFT_M above where it started, or None
+    placed: tuple[str, ...] = ()  # the task's cubes where it wants them when the episode ended
 
     def __post_init__(self) -> None:
         if not 0 <= self.idle_ticks <= self.waiting_ticks <= self.ticks:
@@ -104,6 +109,7 @@ def run_episode(
     text = instruction if instruction is not None else task.default_instruction
     config = AsyncConfig(threshold=threshold, aggregate=aggregate)
     success, lifted, s = _drive(env, task, policy, text, config, latency_s, max_ticks, on_tick)
+    cubes = cube_poses(env)
     return EpisodeResult(
         seed=seed,
         success=success,
@@ -116,6 +122,7 @@ def run_episode(
         mean_latency_s=s.latency_mean_s,
         errors=s.errors,
         lifted=lifted,
+        placed=tuple(c for c in task.colors if task.placed(c, cubes)),
     )
 
 
