@@ -6,7 +6,7 @@ SmolVLA once its fast path serves: the counters say which path and threads, the 
 shows the frames the policy was given.
 
 Run: `.venv/bin/python scripts/screenshot.py [--out docs/screenshot.png] [--classroom |
---first-load | --teleop] [--policy tiny --latency 0]`.
+--first-load | --teleop] [--policy tiny --latency 0] [--seed 3]`.
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ def save(page: Any, args: argparse.Namespace) -> None:
 
 
 def classroom(args: argparse.Namespace) -> None:
-    app = Playground(ServeConfig(port=0, seed=3, teacher_passcode="4321"))
+    app = Playground(ServeConfig(port=0, seed=args.seed, teacher_passcode="4321"))
     app.start()
     try:
         app.runtime.set_latency(args.latency)
@@ -58,9 +58,9 @@ def classroom(args: argparse.Namespace) -> None:
 
 
 @contextlib.contextmanager
-def one_page() -> Iterator[Any]:
-    """A default playground (seed 3) and one Chromium page on it; both closed afterwards."""
-    app = Playground(ServeConfig(port=0, seed=3))
+def one_page(seed: int) -> Iterator[Any]:
+    """A default playground on scene `seed` and one Chromium page on it; both closed afterwards."""
+    app = Playground(ServeConfig(port=0, seed=seed))
     app.start()
     try:
         with browser_page(f"http://127.0.0.1:{app.port}", 1400, 900) as page:
@@ -71,13 +71,13 @@ def one_page() -> Iterator[Any]:
 
 def first_load(args: argparse.Namespace) -> None:
     """What a newcomer sees first: the page as it opens, nothing clicked."""
-    with one_page() as page:
+    with one_page(args.seed) as page:
         save(page, args)
 
 
 def teleop(args: argparse.Namespace) -> None:
     """A teleop session: Take over, then the jog keys (R up, I forward) move the gripper."""
-    with one_page() as page:
+    with one_page(args.seed) as page:
         time.sleep(3)
         page.get_by_role("button", name="Take over").click()
         page.mouse.click(400, 450)  # focus the 3D view for the hotkeys
@@ -97,13 +97,14 @@ def main() -> None:
     ap.add_argument("--first-load", action="store_true", help="the page as it opens")
     ap.add_argument("--teleop", action="store_true", help="Take over and jog with the keys")
     ap.add_argument("--policy", default="scripted", help="scripted, tiny or a checkpoint")
+    ap.add_argument("--seed", type=int, default=3, help="the scene's seed (cube layout)")
     args = ap.parse_args()
     for flag, shot in ((args.classroom, classroom), (args.first_load, first_load),
                        (args.teleop, teleop)):  # fmt: skip
         if flag:
             shot(args)
             return
-    app = Playground(ServeConfig(port=0, seed=3, policy=args.policy))
+    app = Playground(ServeConfig(port=0, seed=args.seed, policy=args.policy))
     app.start()
     try:
         switch = getattr(app.runtime.policy, "fast", None)  # SmolVLA: wait for the fast path
