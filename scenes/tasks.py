@@ -4,8 +4,8 @@ A task is a frozen dataclass of its objects (cube colours). It places the cubes 
 of an episode (`initialize_episode(env, rng)`, reproducible from the generator), judges
 success from the sim state (`success(env)`), and knows how people ask for it
 (`instructions()`). `TaskSpec` is the value object the UI, the CLI and the instruction parser
-pass around: a name plus arguments, written as ``pick_place(red)``, ``stack(red,blue)`` or
-``sort``. Lengths are [m], times [s].
+pass around: a name plus arguments, written as ``pick_place(red)``, ``zone(red)``,
+``stack(red,blue)`` or ``sort``. Lengths are [m], times [s].
 """
 
 from __future__ import annotations
@@ -230,6 +230,46 @@ class Stack(Task):
         return super().success(env) and cube_at_rest(env, self.bottom)
 
 
+def in_zone(color: str, cubes: CubePoses) -> bool:
+    """Cube `color` rests on the table inside the zone of its colour (centre within it)."""
+    p = cubes[color][:3]
+    inside = np.all(np.abs(p[:2] - np.asarray(ZONE_POS[color])) < ZONE_HALF)
+    return bool(inside and abs(p[2] - CUBE_HALF) < Z_TOL)
+
+
+@dataclass(frozen=True)
+class Zone(Task):
+    """Put one cube on the zone of its colour: a fixed place on the table, like the bin, that
+    the starter policy was never shown (what `sort` does for every cube, for one)."""
+
+    color: str = "red"
+    name: ClassVar[str] = "zone"
+    time_limit_s: ClassVar[float] = 20.0
+
+    def __post_init__(self) -> None:
+        _check_color(self.color)
+
+    @property
+    def spec(self) -> TaskSpec:
+        return TaskSpec(self.name, (self.color,))
+
+    @property
+    def colors(self) -> tuple[str, ...]:
+        return (self.color,)
+
+    def instructions(self) -> tuple[str, ...]:
+        c = self.color
+        return (
+            f"put the {c} cube on the {c} zone",
+            f"place the {c} block on its zone",
+            f"move the {c} cube onto the {c} square",
+            f"put the {c} cube in its zone",
+        )
+
+    def placed(self, color: str, cubes: CubePoses) -> bool:
+        return in_zone(color, cubes)
+
+
 @dataclass(frozen=True)
 class Sort(Task):
     """Put each cube in the zone of its colour: centre within the zone, resting on the table."""
@@ -254,14 +294,13 @@ class Sort(Task):
         )
 
     def placed(self, color: str, cubes: CubePoses) -> bool:
-        p = cubes[color][:3]
-        in_zone = np.all(np.abs(p[:2] - np.asarray(ZONE_POS[color])) < ZONE_HALF)
-        return bool(in_zone and abs(p[2] - CUBE_HALF) < Z_TOL)
+        return in_zone(color, cubes)
 
 
 #: Name -> task class; call with the task's colour arguments.
 TASKS: Final[dict[str, Callable[..., Task]]] = {
     PickPlace.name: PickPlace,
+    Zone.name: Zone,
     Stack.name: Stack,
     Sort.name: Sort,
 }
@@ -297,6 +336,8 @@ __all__ = [
     "Task",
     "TaskError",
     "TaskSpec",
+    "Zone",
+    "in_zone",
     "cube_at_rest",
     "cube_poses",
     "get_task",

@@ -97,6 +97,7 @@ CASES = [
     ("pick_place", ("blue",), 1),
     ("stack", ("red", "blue"), 0),
     ("stack", ("green", "red"), 2),
+    ("zone", ("blue",), 3),
     ("sort", (), 0),
 ]
 

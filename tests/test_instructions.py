@@ -25,6 +25,9 @@ UNDERSTOOD = [
     ("Sort the blocks by color.", "sort"),
     ("put each cube in the zone of its colour", "sort"),
     ("place every block on the matching coloured zone", "sort"),
+    ("put the red cube on its zone", "zone(red)"),
+    ("Move the GREEN block onto the green square.", "zone(green)"),
+    ("blue cube to its area", "zone(blue)"),
 ]
 
 REFUSED = [
@@ -36,7 +39,7 @@ REFUSED = [
     ("put the cube in the bin", "which cube"),
     ("put the red and the blue cube in the bin", "one cube in the bin at a time"),
     ("stack the red cube", "two cubes"),
-    ("put the red cube on its zone", "sort"),
+    ("put the red cube on the green zone", "zone of its own colour"),
     ("sort only the red cube", "sort only"),
 ]
 
@@ -58,7 +61,9 @@ def test_refused_with_reason_and_examples(text: str, why: str) -> None:
 @pytest.mark.parametrize("name", sorted(TASKS))
 def test_every_default_instruction_round_trips(name: str) -> None:
     """Each phrasing a task offers parses back to that task."""
-    args = {"pick_place": ("green",), "stack": ("green", "red"), "sort": ()}[name]
+    args = {"pick_place": ("green",), "zone": ("blue",), "stack": ("green", "red"), "sort": ()}[
+        name
+    ]
     task = TASKS[name](*args)
     for text in task.instructions():
         assert parse_instruction(text) == task.spec, text

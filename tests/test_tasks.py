@@ -12,6 +12,7 @@ from scenes.tasks import TASKS, Task, TaskError, TaskSpec, get_task, make_task
 #: One instance of every registered task, with arguments.
 INSTANCES: dict[str, Task] = {
     "pick_place": make_task("pick_place", "red"),
+    "zone": make_task("zone", "green"),
     "stack": make_task("stack", "red", "blue"),
     "sort": make_task("sort"),
 }
@@ -31,6 +32,8 @@ def _solve_by_hand(env: TabletopEnv, task: Task) -> None:
     h = CUBE_HALF
     if task.name == "pick_place":
         env.set_cube_pose(task.colors[0], np.array([*BIN_POS, 0.004 + h + 0.001]), 0.3)
+    elif task.name == "zone":
+        env.set_cube_pose(task.colors[0], np.array([*ZONE_POS[task.colors[0]], h + 0.0005]), 0.1)
     elif task.name == "stack":
         bottom = np.array([0.22, 0.02, h])
         env.set_cube_pose(task.bottom, bottom, 0.2)
@@ -99,6 +102,11 @@ def test_near_misses_are_not_success(env: TabletopEnv) -> None:
     env.set_cube_pose("red", np.array([*ZONE_POS["green"], 3 * h + 0.001]))  # wrong zone
     _settle(env)
     assert not sort.success(env)
+
+    zone = INSTANCES["zone"]  # green
+    env.set_cube_pose("green", np.array([*ZONE_POS["red"], h]))  # on another colour's zone
+    _settle(env)
+    assert not zone.success(env)
 
     pick = INSTANCES["pick_place"]
     env.set_cube_pose("red", np.array([BIN_POS[0], BIN_POS[1] + 0.09, h]))  # beside the bin

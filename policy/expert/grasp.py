@@ -11,7 +11,7 @@ import numpy as np
 
 from scenes.ik import fingers_down_quat
 from scenes.tabletop import BIN_INNER_HALF, BIN_POS, BIN_WALL_HEIGHT, CUBE_HALF, ZONE_POS
-from scenes.tasks import PickPlace, Sort, Stack, Task
+from scenes.tasks import PickPlace, Sort, Stack, Task, Zone
 
 GRIP_OPEN: Final = 32.0  # SO-100 gripper value while approaching (about 4.5 cm between the jaws)
 #: How far the open moving jaw reaches from the cube centre along the closing axis [m].
@@ -125,7 +125,7 @@ def release_goal(
         b = cubes[task.bottom]
         yaw = quat_yaw(b[3:]) if align_stack_yaw else KEEP_YAW
         return b[:3] + [0, 0, 2 * CUBE_HALF + STACK_GAP], yaw
-    if isinstance(task, Sort):
+    if isinstance(task, Sort | Zone):
         zone = np.asarray(ZONE_POS[color])
         # Aim a little inside the zone towards the base: the far zone is at the edge of
         # the fingers-down workspace.

@@ -19,6 +19,7 @@ from scenes.tasks import TaskSpec
 #: Phrasings it understands, shown whenever it refuses.
 EXAMPLES: Final = (
     "put the red cube in the bin",
+    "put the blue cube on its zone",
     "stack the green cube on the blue cube",
     "sort the cubes by colour",
 )
@@ -52,8 +53,8 @@ class InstructionError(ValueError):
     def __init__(self, reason: str) -> None:
         examples = "; ".join(f"'{e}'" for e in EXAMPLES)
         super().__init__(
-            f"{reason}. I can: put one cube (red, green or blue) in the bin, stack one cube on "
-            f"another, or sort the cubes into their zones, e.g. {examples}"
+            f"{reason}. I can: put one cube (red, green or blue) in the bin or on its zone, "
+            f"stack one cube on another, or sort the cubes into their zones, e.g. {examples}"
         )
         self.reason = reason
 
@@ -92,6 +93,15 @@ def parse_instruction(text: str) -> TaskSpec:
             )
         return TaskSpec("sort")
 
+    if ws & ZONE_WORDS and colours and not ws & STACK_WORDS:
+        distinct = sorted({c for _, c in colours}, key=CUBE_COLORS.index)
+        if len(distinct) > 1:
+            raise InstructionError(
+                "each cube has a zone of its own colour: name one cube, not "
+                + " and ".join(distinct)
+            )
+        return TaskSpec("zone", (distinct[0],))
+
     rel = [(i, w) for i, w in enumerate(words) if w in ON_WORDS | UNDER_WORDS]
     if ws & STACK_WORDS or (rel and len(colours) >= 2 and not ws & BIN_WORDS):
         return _stack(colours, rel)
@@ -108,10 +118,6 @@ def parse_instruction(text: str) -> TaskSpec:
             )
         return TaskSpec("pick_place", (distinct[0],))
 
-    if ws & ZONE_WORDS and colours:
-        raise InstructionError(
-            "I cannot place a single cube on a zone; ask me to sort the cubes instead"
-        )
     raise InstructionError(f"I did not understand {_echo(text)} (instructions are in English)")
 
 
