@@ -99,16 +99,25 @@ def plot(rows: list[dict], path: Path, title: str) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 3.6))
-    for arm in ARMS:
-        pts = sorted((r["demos"], 100 * r["success"]) for r in rows if r["arm"] == arm)
-        if pts:
-            ax.plot(*zip(*pts, strict=True), marker="o", label=arm)
-    ax.set_xlabel("new demos")
+    if len({r["demos"] for r in rows}) == 1:  # one demo count: a bar per arm, not a curve
+        arms = [a for a in ARMS if any(r["arm"] == a for r in rows)]
+        rates = [next(100 * r["success"] for r in rows if r["arm"] == a) for a in arms]
+        bars = ax.bar(arms, rates, color=[f"C{ARMS.index(a)}" for a in arms])
+        ax.bar_label(bars, [f"{next(r['successes'] for r in rows if r['arm'] == a)}/"
+                            f"{next(r['episodes'] for r in rows if r['arm'] == a)}"
+                            for a in arms])  # fmt: skip
+        ax.set_xlabel(f"arm ({rows[0]['demos']} new demos)")
+    else:
+        for arm in ARMS:
+            pts = sorted((r["demos"], 100 * r["success"]) for r in rows if r["arm"] == arm)
+            if pts:
+                ax.plot(*zip(*pts, strict=True), marker="o", label=arm)
+        ax.set_xlabel("new demos")
+        ax.legend()
     ax.set_ylabel("held-out success [%]")
     ax.set_ylim(0, 100)
     ax.set_title(title, fontsize=9)
     ax.grid(alpha=0.3)
-    ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -170,7 +179,8 @@ def main() -> None:
     RESULTS.mkdir(parents=True, exist_ok=True)
     out = {"started": started, "args": {k: str(v) for k, v in vars(args).items()}, "rows": rows}
     (RESULTS / f"{args.name}.json").write_text(json.dumps(out, indent=2))
-    title = f"{args.task}: {args.steps} steps a run, {args.held_out} held-out layouts"
+    title = (f"{args.task}: {args.steps} steps a run, {args.held_out} held-out layouts "
+             f"from seed {args.held_out_seed}")  # fmt: skip
     plot(rows, RESULTS / f"{args.name}.png", title)
     print(f"| arm | new demos | train min | {args.task} held-out success | cubes lifted |\n"
           "|---|---|---|---|---|")  # fmt: skip
