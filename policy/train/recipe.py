@@ -57,6 +57,8 @@ SMALL: Final = Recipe(steps=6000, train_backbone=True, step_s=0.30)
 PRETRAINED: Final = Recipe(steps=6000, step_s=0.33)
 #: Few-shot from the shipped starter (`finetune --policy starter`, its settings kept: the VLM
 #: trained too, lr 3e-4; `--no-train-backbone` freezes it): at most 10 minutes of one core.
+#: On 10 demos of `zone(red)`, a place the starter was never shown, it took held-out success
+#: from 0 to 28% (30% on fresh layouts; benchmarks/README.md, "seventeenth session").
 FEW_SHOT: Final = Recipe(steps=1500, step_s=0.33)
 RECIPES: Final = {"tiny": DEFAULT, "small": SMALL, "starter": FEW_SHOT}
 
