@@ -153,12 +153,10 @@ class Task(ABC):
 
 
 @dataclass(frozen=True)
-class PickPlace(Task):
-    """Put one cube into the bin: its centre inside the walls, the cube below the rim."""
+class _OneCube(Task):
+    """A task about one cube, named by its colour: ``name(color)``."""
 
     color: str = "red"
-    name: ClassVar[str] = "pick_place"
-    time_limit_s: ClassVar[float] = 20.0
 
     def __post_init__(self) -> None:
         _check_color(self.color)
@@ -170,6 +168,14 @@ class PickPlace(Task):
     @property
     def colors(self) -> tuple[str, ...]:
         return (self.color,)
+
+
+@dataclass(frozen=True)
+class PickPlace(_OneCube):
+    """Put one cube into the bin: its centre inside the walls, the cube below the rim."""
+
+    name: ClassVar[str] = "pick_place"
+    time_limit_s: ClassVar[float] = 20.0
 
     def instructions(self) -> tuple[str, ...]:
         c = self.color
@@ -238,24 +244,12 @@ def in_zone(color: str, cubes: CubePoses) -> bool:
 
 
 @dataclass(frozen=True)
-class Zone(Task):
+class Zone(_OneCube):
     """Put one cube on the zone of its colour: a fixed place on the table, like the bin, that
     the starter policy was never shown (what `sort` does for every cube, for one)."""
 
-    color: str = "red"
     name: ClassVar[str] = "zone"
     time_limit_s: ClassVar[float] = 20.0
-
-    def __post_init__(self) -> None:
-        _check_color(self.color)
-
-    @property
-    def spec(self) -> TaskSpec:
-        return TaskSpec(self.name, (self.color,))
-
-    @property
-    def colors(self) -> tuple[str, ...]:
-        return (self.color,)
 
     def instructions(self) -> tuple[str, ...]:
         c = self.color
