@@ -29,7 +29,8 @@ def cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return write_dataset(tmp_path_factory.mktemp("data"), "two_eps", episodes=2, ticks=8)
+    # 50 frames: one whole 50-action chunk (fewer is refused, below)
+    return write_dataset(tmp_path_factory.mktemp("data"), "two_eps", episodes=2, ticks=50)
 
 
 def _request(datasets: tuple[Path, ...], out: Path, cache: Path, **kw) -> FinetuneRequest:
@@ -118,6 +119,91 @@ def test_an_incomplete_dataset_is_refused_with_what_it_lacks(
         "meta/episodes/ lacks episode(s) 2 of 3 (info.json counts 3)",
         "the data files lack episode(s) 2 of 3",
     ]
+
+
+def test_too_few_frames_for_one_chunk_is_refused_with_what_to_record(
+    tmp_path: Path, cache: Path, capsys: pytest.CaptureFixture
+) -> None:
+    """lerobot pads a chunk past an episode's end and leaves the padding out of the loss:
+    with no episode as long as one chunk, the end of every chunk is never trained, yet the
+    robot executes it. One long enough episode among short ones is enough."""
+    from app.cli.main import main
+    from policy.train.data import FinetuneError, check_chunk, check_datasets
+
+    short = write_dataset(tmp_path / "data", "short", episodes=2, ticks=20)
+    job = FinetuneJob(_request((short,), tmp_path / "out", cache), lock_path=tmp_path / "lock")
+    with pytest.raises(FinetuneError, match="too few frames for one action chunk") as e:
+        job.start()
+    assert "has 20 frames (0.7 s at 30 Hz)" in str(e.value)
+    assert "chunks of 50 actions" in str(e.value) and "at least 1.7 s" in str(e.value)
+    out = tmp_path / "cli_out"
+    assert main(["finetune", "--dataset", str(short), "--out", str(out)]) == 2
+    assert "too few frames for one action chunk" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists() and not out.exists()
+    long = write_dataset(tmp_path / "data", "long", episodes=1, ticks=50)
+    check_chunk(check_datasets([short, long]), 50)  # no error
+
+
+def _with_info(root: Path, **changes: object) -> Path:
+    info_path = root / "meta" / "info.json"
+    info = json.loads(info_path.read_text())
+    info.update(changes)
+    info_path.write_text(json.dumps(info))
+    return root
+
+
+def test_datasets_of_mixed_fps_or_cameras_are_refused_naming_both(
+    tmp_path: Path, cache: Path
+) -> None:
+    from policy.data.writer import DatasetWriter
+    from policy.train.data import FinetuneError
+
+    data = tmp_path / "data"
+    ours = write_dataset(data, "ours", episodes=1, ticks=50)
+    at_15 = _with_info(write_dataset(data, "at_15", episodes=1, ticks=50), fps=15)
+    writer = DatasetWriter(data, "top_only", cameras=("top",))
+    state = np.zeros(6, np.float32)
+    frames = [(state, state + 1.0, {"top": synthetic_images(t)["top"]}) for t in range(50)]
+    writer.write_episode(frames, "move the arm")
+    for other, theirs in ((at_15, "fps 15"), (writer.root, "cameras ('top',)")):
+        request = _request((ours, other), tmp_path / "out", cache)
+        job = FinetuneJob(request, lock_path=tmp_path / "lock")
+        with pytest.raises(FinetuneError, match="datasets differ") as e:
+            job.start()
+        msg = str(e.value)
+        assert "has fps 30, cameras ('top', 'wrist')" in msg and theirs in msg, msg
+        assert other.name in msg
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_dataset_or_base_whose_features_do_not_fit_is_refused(
+    dataset: Path, tmp_path: Path, cache: Path
+) -> None:
+    """A dataset whose state is not the SO-100's 6 joints, and a base checkpoint whose state
+    input differs from the dataset's, are refused before anything trains."""
+    import shutil
+
+    from policy.smolvla.checkpoint import CheckpointMismatch
+    from policy.smolvla.offline import build_random_pretrained
+    from policy.train.data import FinetuneError
+
+    seven = tmp_path / "seven"
+    shutil.copytree(dataset, seven)
+    info = json.loads((seven / "meta" / "info.json").read_text())
+    info["features"]["observation.state"]["shape"] = [7]
+    _with_info(seven, features=info["features"])
+    job = FinetuneJob(_request((seven,), tmp_path / "out", cache), lock_path=tmp_path / "lock")
+    with pytest.raises(FinetuneError, match=r"'observation.state' has shape \(7,\)"):
+        job.start()
+
+    base = build_random_pretrained(tmp_path / "base" / "pretrained_model", "tiny", cache_dir=cache)
+    config = json.loads((base / "config.json").read_text())
+    config["input_features"]["observation.state"]["shape"] = [7]
+    (base / "config.json").write_text(json.dumps(config))
+    request = _request((dataset,), tmp_path / "out", cache, policy=str(base))
+    with pytest.raises(CheckpointMismatch, match=r"state dim is \(7,\), the SO-100 scene"):
+        FinetuneJob(request, lock_path=tmp_path / "lock").start()
+    assert not (tmp_path / "out").exists() and finetune_running(tmp_path / "lock") is None
 
 
 @pytest.mark.parametrize("lr", [0.0, -1e-4, float("nan"), 2.0])

@@ -183,7 +183,7 @@ def test_saving_into_a_dataset_during_a_finetune_leaves_the_run_valid(
     from policy.train.job import FinetuneJob, FinetuneRequest
 
     monkeypatch.setattr(finetune, "DEFAULT_CACHE", data.parent / "cache")
-    root = write_demos(data, "demos", "put the red cube in the bin", episodes=2)
+    root = write_demos(data, "demos", "put the red cube in the bin", episodes=2, ticks=50)
     job = FinetuneJob(
         FinetuneRequest(
             datasets=(root,), policy="tiny", steps=2, batch_size=2, out_dir=data / "runs" / "r1"

@@ -59,7 +59,7 @@ def test_accelerate_command_lines() -> None:
 
 @pytest.mark.slow
 def test_accelerate_launch_with_one_process_trains_two_steps(tmp_path: Path) -> None:
-    data = write_dataset(tmp_path / "data", "two_eps", episodes=2, ticks=8)
+    data = write_dataset(tmp_path / "data", "two_eps", episodes=2, ticks=50)
     req = FinetuneRequest(
         datasets=(data,), policy="tiny", steps=2, batch_size=2, out_dir=tmp_path / "run",
         cache_dir=tmp_path / "cache", num_processes=1,
@@ -75,7 +75,7 @@ def test_accelerate_launch_with_one_process_trains_two_steps(tmp_path: Path) -> 
 
 @pytest.mark.slow
 def test_a_finetune_with_eval_freq_records_an_evaluation_in_the_sim(tmp_path: Path) -> None:
-    data = write_dataset(tmp_path / "data", "two_eps", episodes=2, ticks=8)
+    data = write_dataset(tmp_path / "data", "two_eps", episodes=2, ticks=50)
     req = FinetuneRequest(
         datasets=(data,), policy="tiny", steps=2, batch_size=2, out_dir=tmp_path / "run",
         cache_dir=tmp_path / "cache", eval_freq=2, eval_episodes=1, eval_task="pick_place",

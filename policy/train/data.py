@@ -36,6 +36,7 @@ class DatasetInfo:
     frames: int
     fps: int
     cameras: tuple[str, ...]  # scene camera names, from `observation.images.<name>`
+    longest_episode: int  # [frames] from `meta/episodes/` (`frames` while a save is under way)
 
 
 def read_dataset(root: str | Path) -> DatasetInfo:
@@ -68,7 +69,36 @@ def read_dataset(root: str | Path) -> DatasetInfo:
                 f"dataset {root} is incomplete, lerobot cannot load it: {'; '.join(missing)}. "
                 "Record it again, or move it to the trash"
             )
-    return DatasetInfo(root, episodes, int(info["total_frames"]), int(info["fps"]), cameras)
+    frames = int(info["total_frames"])
+    return DatasetInfo(root, episodes, frames, int(info["fps"]), cameras, _longest(root, frames))
+
+
+def _longest(root: Path, frames: int) -> int:
+    """The longest episode's length [frames] from `meta/episodes/`; `frames` (the total)
+    when none is listed yet."""
+    import pyarrow.parquet as pq
+
+    files = sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
+    try:
+        lengths = [n for f in files for n in pq.read_table(f, columns=["length"])["length"]]
+    except Exception as e:  # unreadable metadata: what lerobot would trip on too
+        raise FinetuneError(f"dataset {root}: meta/episodes/ unreadable ({e})") from e
+    return max((int(n.as_py()) for n in lengths), default=frames)
+
+
+def check_chunk(infos: list[DatasetInfo], chunk_size: int) -> None:
+    """Some episode holds one whole action chunk of `chunk_size` steps, or `FinetuneError`:
+    lerobot pads a chunk past an episode's end and masks the padding out of the loss, so with
+    no episode that long the chunk's tail is never trained, yet the robot executes it."""
+    longest = max(infos, key=lambda d: d.longest_episode)
+    if longest.longest_episode < chunk_size:
+        n, fps = longest.longest_episode, longest.fps
+        raise FinetuneError(
+            f"too few frames for one action chunk: the longest episode ({longest.root.name}) "
+            f"has {n} frames ({n / fps:.1f} s at {fps} Hz), the policy predicts chunks of "
+            f"{chunk_size} actions ({chunk_size / fps:.1f} s), so the end of every chunk would "
+            f"never be trained; record demos of at least {chunk_size / fps:.1f} s"
+        )
 
 
 def check_datasets(roots: list[str | Path] | tuple[str | Path, ...]) -> list[DatasetInfo]:
@@ -145,6 +175,7 @@ __all__ = [
     "DatasetInfo",
     "FinetuneError",
     "NoEpisodesError",
+    "check_chunk",
     "check_datasets",
     "complete_checkpoints",
     "merge_datasets",

@@ -40,11 +40,12 @@ from policy.smolvla.checkpoint import (
     read_noise_scale,
     write_async_card,
 )
-from policy.smolvla.offline import DEFAULT_CACHE
+from policy.smolvla.offline import DEFAULT_CACHE, POLICY_SETTINGS
 from policy.train.args import SCRATCH_BASES, base_args, base_checkpoint, check_trained_stats
 from policy.train.data import (
     FinetuneError,
     NoEpisodesError,
+    check_chunk,
     check_datasets,
     merge_datasets,
     repair_last_link,
@@ -196,12 +197,17 @@ class FinetuneJob:
         if self.merged_root.exists():
             raise FinetuneError(f"{self.merged_root} exists; choose a new --out dir")
         rename: dict[str, str] = {}
+        if req.policy in SCRATCH_BASES:
+            check_chunk(infos, int(POLICY_SETTINGS[req.policy]["chunk_size"]))
         if is_hub_id(req.policy):
             if hub_offline():
                 raise FinetuneError(
                     f"base {req.policy!r} is on the Hugging Face hub, but HF_HUB_OFFLINE is set; "
                     "use 'tiny' or a local checkpoint"
                 )
+            from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
+
+            check_chunk(infos, SmolVLAConfig().chunk_size)  # the hub base's, lerobot's default
             rename = {
                 IMAGE_PREFIX + c: IMAGE_PREFIX + a
                 for c, a in BASE_CAMERA_ALIASES.items()
@@ -209,7 +215,9 @@ class FinetuneJob:
             }
         elif req.policy not in SCRATCH_BASES:
             base = base_checkpoint(req.policy, req.cache_dir)
-            mapping = check_features(read_config(base), infos[0].cameras)
+            config = read_config(base)
+            mapping = check_features(config, infos[0].cameras)
+            check_chunk(infos, int(config.get("chunk_size", 50)))
             self.base_async = read_async_settings(base)
             self.base_noise = read_noise_scale(base)
             rename = {IMAGE_PREFIX + c: k for c, k in mapping.items() if k != IMAGE_PREFIX + c}
