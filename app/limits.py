@@ -29,6 +29,7 @@ LATENCY_MAX_S: Final = 2.0  # [s] the added compute latency per chunk
 FINETUNE_STEPS_MAX: Final = 100_000
 BATCH_SIZE_MAX: Final = 256
 EVAL_EPISODES_MAX: Final = 100
+DIAGNOSE_HORIZON_MAX: Final = 49  # [frames] the farthest chunk step the open-loop check compares
 JOG_STEP_MM: Final = (1.0, 50.0)  # [mm] the keyboard jog step
 GIZMO_BOUNDS_M: Final = ((-1.0, 1.0), (-1.0, 1.0), (-0.5, 1.5))  # [m] world x, y, z of the gizmo
 
@@ -38,6 +39,7 @@ SAVES_PER_MINUTE: Final = 6  # "Save episode"
 EXPORTS_PER_MINUTE: Final = 3  # "Export HTML replay"
 EVALS_PER_MINUTE: Final = 3  # "Quick evaluation"
 FINETUNES_PER_MINUTE: Final = 2  # "Start finetune"
+DIAGNOSES_PER_MINUTE: Final = 3  # "Open-loop check"
 REFRESHES_PER_MINUTE: Final = 20  # the "Refresh list(s)" buttons
 RATE_LIMITS: Final[dict[str, int]] = {
     "instruction": INSTRUCTIONS_PER_MINUTE,
@@ -45,15 +47,20 @@ RATE_LIMITS: Final[dict[str, int]] = {
     "export": EXPORTS_PER_MINUTE,
     "quick_eval": EVALS_PER_MINUTE,
     "finetune": FINETUNES_PER_MINUTE,
+    "diagnose": DIAGNOSES_PER_MINUTE,
     "refresh": REFRESHES_PER_MINUTE,
 }
 
 # ---- what browsers are sent -----------------------------------------------------------------
 LOSS_PLOT_POINTS: Final = 500  # the loss plot is decimated to at most this many points
+DIAGNOSE_FRAMES: Final = 120  # recorded frames the open-loop check feeds a policy and plots
 
 __all__ = [
     "BATCH_SIZE_MAX",
     "DATASET_NAME_MAX_CHARS",
+    "DIAGNOSES_PER_MINUTE",
+    "DIAGNOSE_FRAMES",
+    "DIAGNOSE_HORIZON_MAX",
     "ECHO_MAX_CHARS",
     "EVALS_PER_MINUTE",
     "EVAL_EPISODES_MAX",

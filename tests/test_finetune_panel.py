@@ -48,7 +48,7 @@ def _wait(cond, messages: list[tuple[str, str]], timeout_s: float = 600.0) -> No
         time.sleep(0.2)
 
 
-def _write_demos(data: Path, name: str, episodes: int = 2, ticks: int = 8) -> None:
+def _write_demos(data: Path, name: str, episodes: int = 2, ticks: int = 50) -> None:
     """A tiny dataset whose task is one the scene can evaluate (pick_place(red))."""
     writer = DatasetWriter(data, name)
     for ep in range(episodes):
@@ -61,7 +61,7 @@ def _write_demos(data: Path, name: str, episodes: int = 2, ticks: int = 8) -> No
 
 def test_start_without_datasets_is_refused(panel_env) -> None:
     panel, _, messages, _ = panel_env
-    assert panel.base.options[0].startswith("tiny")
+    assert panel.base.options[0].startswith("starter")  # few-shot from it is the default
     assert "lerobot/smolvla_base" not in panel.base.options  # HF_HUB_OFFLINE=1 in tests
     panel._start()
     assert messages[-1][0] == "warning" and "Tick at least one dataset" in messages[-1][1]
@@ -78,7 +78,10 @@ def test_the_starter_and_pretrain_bases_are_offered_with_their_recipes(panel_env
     (data / "half" / "pretrain.json").write_text("{}")
     panel.refresh()
     assert [o for o in panel.base.options if o.startswith("pretrained:")] == ["pretrained: pv"]
-    assert panel.steps.value == DEFAULT.steps
+    assert panel.base.value.startswith("starter")
+    assert (panel.steps.value, panel.batch.value) == (FEW_SHOT.steps, FEW_SHOT.batch_size)
+    minutes = round(FEW_SHOT.expected_wall_s(FEW_SHOT.steps, FEW_SHOT.batch_size) / 60)
+    assert f"about {minutes} min" in panel.expected.content
     panel.base.value = "pretrained: pv"
     assert (panel.steps.value, panel.batch.value) == (PRETRAINED.steps, PRETRAINED.batch_size)
     minutes = round(PRETRAINED.expected_wall_s(PRETRAINED.steps, PRETRAINED.batch_size) / 60)
@@ -88,8 +91,10 @@ def test_the_starter_and_pretrain_bases_are_offered_with_their_recipes(panel_env
     assert panel._bases[panel.base.value] == "starter"
     assert panel.steps.value == FEW_SHOT.steps
     assert FEW_SHOT.expected_wall_s(FEW_SHOT.steps, FEW_SHOT.batch_size) <= 600
-    panel.base.value = panel.base.options[0]  # back to tiny: its recipe again
+    panel.base.value = "tiny (offline, from scratch)"  # tiny: its recipe
     assert panel.steps.value == DEFAULT.steps
+    minutes = round(DEFAULT.expected_wall_s(DEFAULT.steps, DEFAULT.batch_size) / 60)
+    assert f"about {minutes} min" in panel.expected.content
     assert not messages
 
 

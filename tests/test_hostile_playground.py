@@ -231,7 +231,7 @@ def test_hostile_browsers_change_nothing_and_an_honest_one_still_drives(
         teacher, {k: h for k, h in inputs.items() if not isinstance(h, GuiButtonHandle)}, False
     )
     for text in ("Save episode", "Export HTML replay", "Quick evaluation", "Start finetune",
-                  "Refresh list", "Refresh lists"):  # fmt: skip
+                  "Open-loop check", "Refresh list", "Refresh lists"):  # fmt: skip
         for _ in range(40):
             teacher.gui(by_label(app, text)._impl.uuid, value=True)
     attack_messages(teacher, app, actions=False)
@@ -249,6 +249,7 @@ def test_hostile_browsers_change_nothing_and_an_honest_one_still_drives(
         "At most 3 exports",
         "At most 3 quick evaluations",
         "At most 2 finetune starts",
+        "At most 3 open-loop checks",
         "At most 20 refreshes",
     }, slow
     assert teacher_id in app.gate.rates.tracked_clients()

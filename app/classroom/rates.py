@@ -1,8 +1,9 @@
 """`RateLimits`: at most N actions of a kind per browser per sliding minute.
 
 Pure logic, no viser: clients are integer ids, actions are the names of
-`app.limits.RATE_LIMITS` (instruction, save, export, quick_eval, finetune, refresh). A browser's
-counters go when it disconnects (`forget`). Thread-safe; times from `clock` [s].
+`app.limits.RATE_LIMITS` (instruction, save, export, quick_eval, finetune, diagnose,
+refresh). A browser's counters go when it disconnects (`forget`). Thread-safe; times from
+`clock` [s].
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ PLURALS = {
     "export": "exports",
     "quick_eval": "quick evaluations",
     "finetune": "finetune starts",
+    "diagnose": "open-loop checks",
     "refresh": "refreshes",
 }
 

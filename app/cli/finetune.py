@@ -39,9 +39,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--policy",
-        default="tiny",
-        help="base: tiny | small (from scratch) | starter (shipped, few-shot) | checkpoint PATH"
-        " | Hub id (default tiny)",
+        default="starter",
+        help="base: starter (shipped, few-shot: the loop that works) | tiny | small (from "
+        "scratch) | checkpoint PATH | Hub id (default starter)",
     )
     p.add_argument(
         "--steps",

@@ -1,14 +1,16 @@
-"""The training recipe `finetune` and the Finetune panel start from: what was measured to make
-a SmolVLA trained here succeed in our sim (benchmarks/README.md, "Learning").
+"""The training recipes `finetune` and the Finetune panel start from: what was measured to make
+a SmolVLA trained here succeed in our sim (benchmarks/README.md, "Learning"). Both default to
+`FEW_SHOT` from the shipped starter, the loop that succeeds on held-out layouts; `DEFAULT` is
+`tiny` from scratch's.
 
-Measured on one demonstration of `pick_place` (seed 0), tiny SmolVLA from scratch, batch 8,
-scored by `eval` on that layout: at lerobot's default lr 1e-4 the policy did not reproduce it
-after 1000 steps (0/1; the gripper stopped 1.8 cm short of the cube), at lr 1e-3 it did after
-750 and 1500 steps (1/1), with lerobot's default freezing (only the action expert and the
-projections train) as with the whole backbone unfrozen, which made no difference there. So the
-recipe changes the learning rate only. Checkpoints keep it in their config, so a finetune from
-one inherits it. On 10 demos (varied layouts) no setting tried here succeeded on held-out
-layouts yet (benchmarks/README.md, "Learning").
+`DEFAULT` was measured on one demonstration of `pick_place` (seed 0), tiny SmolVLA from
+scratch, batch 8, scored by `eval` on that layout: at lerobot's default lr 1e-4 the policy did
+not reproduce it after 1000 steps (0/1; the gripper stopped 1.8 cm short of the cube), at lr
+1e-3 it did after 750 and 1500 steps (1/1), with lerobot's default freezing (only the action
+expert and the projections train) as with the whole backbone unfrozen, which made no difference
+there. So the recipe changes the learning rate only. Checkpoints keep it in their config, so a
+finetune from one inherits it. From scratch on 10 demos (varied layouts) no setting tried here
+succeeded on held-out layouts; from the starter, `FEW_SHOT` does (below).
 """
 
 from __future__ import annotations

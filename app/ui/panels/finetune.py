@@ -1,5 +1,6 @@
 """The finetune panel: pick datasets and a base, train in the background, watch progress,
-then hot-swap the new checkpoint into the running app and see a quick success rate.
+then hot-swap the new checkpoint into the running app, see a quick success rate, and check it
+open loop on recorded frames (`app.ui.panels.diagnose`).
 
 Self-contained: `FinetunePanel(server, runtime, data_dir, notify, gate, inference)`.
 Training is a `policy.train.job.FinetuneJob` (a `lerobot-train` subprocess), polled at 2 Hz on
@@ -39,9 +40,10 @@ from app.runtime.catalog import (
 )
 from app.runtime.policies import load_policy
 from app.runtime.policy_runtime import PolicyRuntime
+from app.ui.panels.diagnose import DiagnoseView
 from app.ui.text import md_escape
 from policy.net import hub_offline
-from policy.train.recipe import DEFAULT as RECIPE
+from policy.train.recipe import FEW_SHOT as RECIPE
 from policy.train.recipe import Recipe, recipe_for
 
 if TYPE_CHECKING:
@@ -98,7 +100,7 @@ class FinetunePanel:
         gui = self.server.gui
         with gui.add_folder("Finetune"):
             self._ds_folder = gui.add_folder("Datasets")
-            self.base = gui.add_dropdown("Base", (TINY,))
+            self.base = gui.add_dropdown("Base", (STARTER,))  # few-shot: the loop that works
             self.steps = gui.add_number(
                 "Steps", RECIPE.steps, min=1, max=FINETUNE_STEPS_MAX, step=1
             )
@@ -142,6 +144,10 @@ class FinetunePanel:
             )
             self.eval_button = gui.add_button("Quick evaluation")
             self.eval_result = gui.add_markdown("")
+            with gui.add_folder("Open-loop check", expand_by_default=False):
+                self.diagnose = DiagnoseView(
+                    self.server, self.gate, self._notify, self.runtime.model, self._chosen
+                )
         teach, gate = Right.TEACH, self.gate
         for handle in (self.policy, self.eval_episodes, self.eval_every):
             gate.value(handle, teach)
@@ -182,10 +188,13 @@ class FinetunePanel:
                 self.gate.value(box, Right.TEACH)
                 self._ds_boxes[d.name] = box
                 self._ds_tasks[d.name] = d.tasks
+        self.diagnose.set_datasets(
+            {f"{d.name} ({d.episodes} ep)": self.data_dir / d.name for d in datasets}
+        )
         runs = {f"checkpoint: {k}": str(v) for k, v in find_checkpoints(self.data_dir).items()}
         pre = {f"pretrained: {k}": str(v) for k, v in find_pretrained(self.data_dir).items()}
         hub = {HUB_BASE: HUB_BASE} if hub_online() else {}
-        self._bases = {TINY: "tiny", STARTER: "starter", **pre, **runs, **hub}
+        self._bases = {STARTER: "starter", TINY: "tiny", **pre, **runs, **hub}
         self.base.options = tuple(self._bases)
         self._policies = policy_choices(self.data_dir)
         current = self.gate.read(self.policy)
@@ -246,7 +255,7 @@ class FinetunePanel:
 
     def _recipe(self) -> Recipe:
         """The recipe of the chosen base (`policy.train.recipe.recipe_for`)."""
-        return recipe_for(self._bases.get(str(self.gate.read(self.base)), "tiny"))
+        return recipe_for(self._bases.get(str(self.gate.read(self.base)), "starter"))
 
     def _base_changed(self) -> None:
         """A new base brings its recipe's steps and batch size (and so the expected time)."""
@@ -353,6 +362,11 @@ class FinetunePanel:
         if spec is None:
             raise ValueError(f"unknown policy {label!r}; choose one of {list(self._policies)}")
         return spec
+
+    def _chosen(self) -> tuple[str, str]:
+        """The Policy list's choice: (label, `load_policy` spec)."""
+        label = str(self.gate.read(self.policy))
+        return label, self._spec(label)
 
     def _use(self, label: str) -> None:
         policy = load_policy(self._spec(label), self.runtime.model, inference=self.inference)
