@@ -5,8 +5,10 @@ screenshot is what a second (watching) browser sees. `--policy tiny` (or a check
 SmolVLA once its fast path serves: the counters say which path and threads, the Cameras panel
 shows the frames the policy was given.
 
+With `--diagnose DATASET`, the Policy folder's Open-loop check of `--policy` on that dataset.
+
 Run: `.venv/bin/python scripts/screenshot.py [--out docs/screenshot.png] [--classroom |
---first-load | --teleop] [--policy tiny --latency 0] [--seed 3]`.
+--first-load | --teleop | --diagnose DATASET] [--policy tiny --latency 0] [--seed 3]`.
 """
 
 from __future__ import annotations
@@ -87,6 +89,39 @@ def teleop(args: argparse.Namespace) -> None:
         save(page, args)
 
 
+def diagnose(args: argparse.Namespace) -> None:
+    """The Policy folder's Open-loop check: `--policy` on the dataset `--diagnose` (copied into
+    a fresh data dir), started by a click in the browser; the shot is the sidebar with the
+    per-joint errors and the plot of predicted against recorded."""
+    import shutil
+    import tempfile
+
+    data = Path(tempfile.mkdtemp(prefix="shot-data-"))
+    shutil.copytree(args.diagnose, data / args.diagnose.name)
+    app = Playground(ServeConfig(port=0, seed=args.seed, data_dir=data))
+    app.start()
+    try:
+        panel = app.finetune_panel
+        panel.policy.value = next(o for o in panel.policy.options if o.startswith(args.policy))
+        panel.diagnose.joint.value = args.joint
+        panel.diagnose.horizon.value = args.horizon
+        with browser_page(f"http://127.0.0.1:{app.port}", 1400, 1300) as page:
+            time.sleep(3)
+            for folder in ("Instruction", "Cameras", "Record", "Finetune"):  # room for it
+                with contextlib.suppress(Exception):
+                    page.get_by_text(folder, exact=True).first.click(timeout=2000)
+            page.get_by_text("Open-loop check", exact=True).first.click()
+            page.get_by_role("button", name="Open-loop check").click()
+            wait_until(lambda: "normalised error **" in panel.diagnose.result.content, 600, "it")
+            time.sleep(1.0)  # the plot's new data
+            page.locator(".u-title", has_text=args.joint).scroll_into_view_if_needed()
+            print(panel.diagnose.result.content.splitlines()[0])
+            save(page, args)
+    finally:
+        app.stop()
+        shutil.rmtree(data, ignore_errors=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("docs/screenshot.png"))
@@ -98,9 +133,14 @@ def main() -> None:
     ap.add_argument("--teleop", action="store_true", help="Take over and jog with the keys")
     ap.add_argument("--policy", default="scripted", help="scripted, tiny or a checkpoint")
     ap.add_argument("--seed", type=int, default=3, help="the scene's seed (cube layout)")
+    ap.add_argument("--diagnose", type=Path, metavar="DATASET",
+                    help="the Open-loop check of --policy (a Policy list label's start, e.g. "
+                    "starter) on this dataset")  # fmt: skip
+    ap.add_argument("--joint", default="shoulder_pan.pos", help="the joint --diagnose plots")
+    ap.add_argument("--horizon", type=int, default=0, help="--diagnose's steps ahead")
     args = ap.parse_args()
     for flag, shot in ((args.classroom, classroom), (args.first_load, first_load),
-                       (args.teleop, teleop)):  # fmt: skip
+                       (args.teleop, teleop), (args.diagnose, diagnose)):  # fmt: skip
         if flag:
             shot(args)
             return

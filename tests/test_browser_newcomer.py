@@ -99,3 +99,30 @@ def test_the_queue_plot_has_its_size_at_first_paint(playground: Playground) -> N
             " const r = c.getBoundingClientRect(); return [r.width, r.height]; })"
         )
         assert sizes and all(w > 200 and h > 80 for w, h in sizes), sizes  # not a thin column
+
+
+@pytest.mark.slow
+def test_the_open_loop_check_is_clicked_and_shows_its_errors_and_plot(
+    playground: Playground,
+) -> None:
+    """The Policy folder's Open-loop check, clicked in the real client: the tiny SmolVLA on a
+    recorded dataset; the page shows the normalised error per joint and the plot redraws."""
+    from tests.test_train_offline import write_dataset
+
+    app = playground
+    write_dataset(app.config.data_dir, "demos", episodes=2, ticks=12)
+    app.finetune_panel.refresh()
+    app.finetune_panel.policy.value = "tiny (random SmolVLA)"
+    with browser_page(app.url, 1400, 1300) as page:
+        wait_until(lambda: "demos (2 ep)" in page.inner_text("body"), 60, "the dataset listed")
+        page.get_by_text("Open-loop check", exact=True).first.click()  # open its folder
+        page.get_by_role("button", name="Open-loop check").click()
+        wait_until(lambda: "normalised error" in page.inner_text("body"), 300, "the result")
+        body = page.inner_text("body")
+        assert "on demos, 0 steps ahead" in body and "over 6 frames" in body, body[-600:]
+        assert all(name in body for name in ("shoulder_pan.pos", "gripper.pos"))
+        wait_until(
+            lambda: page.locator(".u-title", has_text="shoulder_pan.pos [deg]: error").count(),
+            30,
+            "the plot titled with the joint",
+        )
