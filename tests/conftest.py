@@ -1,13 +1,17 @@
-"""Shared fixtures: a default tabletop per test module, and a running playground on a free
-loopback port."""
+"""Shared fixtures: a default tabletop per test module, a bare viser server, and a running
+playground on a free loopback port."""
 
 from __future__ import annotations
 
 import os
 from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import pytest
+
+if TYPE_CHECKING:
+    import viser
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -26,6 +30,18 @@ ARTIFACTS = Path(__file__).resolve().parent / "artifacts"
 def env() -> TabletopEnv:
     """A default tabletop (no randomisation), shared by one module's tests, which reset it."""
     return TabletopEnv()
+
+
+@pytest.fixture
+def server() -> Iterator[viser.ViserServer]:
+    """A bare viser server on a free loopback port, stopped afterwards."""
+    import viser
+
+    s = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        yield s
+    finally:
+        s.stop()
 
 
 @pytest.fixture

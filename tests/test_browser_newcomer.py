@@ -91,14 +91,27 @@ def test_a_saved_episode_appears_in_the_finetune_datasets(
         wait_until(lambda: "newcomer (1 ep)" in page.inner_text("body"), 30, "the dataset box")
 
 
+def plot_sizes(page, titles: tuple[str, ...]) -> dict[str, list[float]]:
+    """Title -> [width, height] [px] of each uPlot canvas with one of `titles` on the page."""
+    return page.evaluate(
+        "(titles) => Object.fromEntries([...document.querySelectorAll('.uplot')]"
+        ".map(u => [u.querySelector('.u-title')?.textContent ?? '', u.querySelector('canvas')])"
+        ".filter(([t, c]) => c && titles.some(x => t.startsWith(x)))"
+        ".map(([t, c]) => { const r = c.getBoundingClientRect();"
+        " return [t, [r.width, r.height]]; }))",
+        list(titles),
+    )
+
+
 def test_the_queue_plot_has_its_size_at_first_paint(playground: Playground) -> None:
+    """The plots of the folders open at first load (a plot in a closed folder is sized when
+    the folder opens: the open-loop check's test looks at that one)."""
+    open_at_load = ("queue and inference latency", "training loss and in-sim success")
     with browser_page(playground.url) as page:
         page.wait_for_selector(".uplot canvas", timeout=60_000)
-        sizes = page.evaluate(
-            "() => [...document.querySelectorAll('.uplot canvas')].map(c => {"
-            " const r = c.getBoundingClientRect(); return [r.width, r.height]; })"
-        )
-        assert sizes and all(w > 200 and h > 80 for w, h in sizes), sizes  # not a thin column
+        wait_until(lambda: len(plot_sizes(page, open_at_load)) == 2, 60, "both plots")
+        sizes = plot_sizes(page, open_at_load)
+        assert all(w > 200 and h > 80 for w, h in sizes.values()), sizes  # not a thin column
 
 
 @pytest.mark.slow
@@ -126,3 +139,5 @@ def test_the_open_loop_check_is_clicked_and_shows_its_errors_and_plot(
             30,
             "the plot titled with the joint",
         )
+        sizes = plot_sizes(page, ("shoulder_pan.pos",))
+        assert len(sizes) == 1 and all(w > 200 and h > 80 for w, h in sizes.values()), sizes

@@ -30,15 +30,6 @@ Messages = list[tuple[str, str]]
 
 
 @pytest.fixture
-def server() -> Iterator[viser.ViserServer]:
-    s = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
-    try:
-        yield s
-    finally:
-        s.stop()
-
-
-@pytest.fixture
 def panel(server: viser.ViserServer, tmp_path: Path) -> Iterator[tuple[FinetunePanel, Messages]]:
     data = tmp_path / "data"
     data.mkdir()

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import logging
 import socket
-from collections.abc import Iterator
 from pathlib import Path
 
 import msgspec
@@ -17,15 +16,6 @@ from websockets.sync.client import connect
 
 from app.classroom.origin import OriginCheck, normalise_origin, origin_allowed
 from tests.support.wire_client import CAMERA, wait_for
-
-
-@pytest.fixture
-def server() -> Iterator[viser.ViserServer]:
-    s = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
-    try:
-        yield s
-    finally:
-        s.stop()
 
 
 def handshake(port: int, origin: str | None, host: str | None = None) -> str:
