@@ -10,8 +10,8 @@ held-out layouts of `--task` from `--seed`, every one at the same settings (`--t
 `--aggregate`, `--noise-scale`, passed to each eval: a checkpoint whose card names settings
 would otherwise be scored at its card's, one without at the defaults). Each eval is cached as
 `WORK/evals/<run>_<step>_s<seed>_n<n>_g<G>_<AGG>_x<S>.json` and skipped when present (so a
-curve can be drawn while its runs still train), `--jobs` of them at once, each pinned to its
-own core with one torch thread.
+curve can be drawn while its runs still train), `--jobs` of them at once (or one on each of
+`--cores`), each pinned to its own core with one torch thread.
 
 Prints a table and writes `results/<name>.json` and `<name>.png`.
 
@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import queue
 import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
@@ -141,15 +142,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--aggregate", default="latest_only")
     ap.add_argument("--noise-scale", type=float, default=0.0)
     ap.add_argument("--jobs", type=int, default=2, help="evals at once, one core each")
+    ap.add_argument("--cores", type=int, nargs="+", help="the cores they run on (default 0..)")
     ap.add_argument("--work", type=Path, default=ROOT / "benchmarks" / "out" / "curve")
     ap.add_argument("--name", default="checkpoint_curve", help="results/<name>.json and .png")
     args = ap.parse_args(argv)
 
     todo = points(args)
-    with ThreadPoolExecutor(args.jobs) as pool:
-        futures = [pool.submit(evaluate, p["policy"], p["cache"], i % args.jobs, args)
-                   for i, p in enumerate(todo)]  # fmt: skip
-        results = [f.result() for f in futures]
+    free_cores: queue.Queue[int] = queue.Queue()
+    for core in args.cores or range(args.jobs):
+        free_cores.put(core)
+
+    def on_a_free_core(p: dict) -> dict:  # never two evals on one core
+        core = free_cores.get()
+        try:
+            return evaluate(p["policy"], p["cache"], core, args)
+        finally:
+            free_cores.put(core)
+
+    with ThreadPoolExecutor(free_cores.qsize()) as pool:
+        results = list(pool.map(on_a_free_core, todo))
     rows = []
     print(f"{args.task}, {args.episodes} held-out layouts from {args.seed}, g {args.threshold:g} "
           f"{args.aggregate}, noise {args.noise_scale:g}")  # fmt: skip

@@ -55,22 +55,50 @@ def datasets(work: Path, demos: int, log: Path) -> Path:
     return merged
 
 
+def train_act(
+    data: Path,
+    out: Path,
+    steps: int,
+    save_every: int,
+    batch_size: int,
+    lr: float,
+    seed: int,
+    log: Path,
+) -> None:
+    """`lerobot-train` of ACT from scratch on the dataset `data` into the run dir `out`."""
+    run([str(BIN / "lerobot-train"), "--policy.type=act",
+         "--policy.pretrained_backbone_weights=null", "--policy.chunk_size=50",
+         "--policy.n_action_steps=50", f"--policy.optimizer_lr={lr:g}",
+         f"--policy.optimizer_lr_backbone={lr:g}", "--policy.device=cpu",
+         "--policy.push_to_hub=false", f"--dataset.repo_id=local/{data.name}",
+         f"--dataset.root={data}", f"--batch_size={batch_size}", f"--steps={steps}",
+         f"--save_freq={save_every or steps}", "--log_freq=10",
+         "--dataset.video_backend=pyav", "--num_workers=0", "--wandb.enable=false",
+         f"--seed={seed}", f"--output_dir={out}"], log)  # fmt: skip
+
+
+def eval_act(model: Path, task: str, episodes: int, seed: int, out: Path, log: Path) -> list[bool]:
+    """`lerobot-eval` of the ACT checkpoint `model` on `task` (a task spec), `episodes` layouts
+    from `seed`, into `out` (skipped when its `eval_info.json` exists): a success per episode."""
+    info = out / "eval_info.json"
+    if not info.is_file():
+        run([str(BIN / "lerobot-eval"), f"--policy.path={model}", "--policy.device=cpu",
+             "--env.type=so100_tabletop", f"--env.task={task}",
+             "--env.image_stride=50",  # = n_action_steps: fresh cameras at every chunk
+             f"--eval.n_episodes={episodes}", "--eval.batch_size=1", f"--seed={seed}",
+             f"--output_dir={out}"], log)  # fmt: skip
+    (per_task,) = json.loads(info.read_text())["per_task"]
+    return [bool(s) for s in per_task["metrics"]["successes"]]
+
+
 def train(args: argparse.Namespace, merged: Path, log: Path) -> tuple[Path, float]:
     """`lerobot-train` of ACT (skipped if done): the run dir and its wall time [s]."""
     out = args.work / "act" / "run"
     timing = args.work / "act" / "train_s.json"
     if not timing.is_file():
         t0 = time.monotonic()
-        run([str(BIN / "lerobot-train"), "--policy.type=act",
-             "--policy.pretrained_backbone_weights=null", "--policy.chunk_size=50",
-             "--policy.n_action_steps=50", f"--policy.optimizer_lr={args.lr:g}",
-             f"--policy.optimizer_lr_backbone={args.lr:g}", "--policy.device=cpu",
-             "--policy.push_to_hub=false", f"--dataset.repo_id=local/{merged.name}",
-             f"--dataset.root={merged}", f"--batch_size={args.batch_size}",
-             f"--steps={args.steps}", f"--save_freq={args.save_every or args.steps}",
-             "--log_freq=10", "--dataset.video_backend=pyav",
-             "--num_workers=0", "--wandb.enable=false", f"--seed={args.seed}",
-             f"--output_dir={out}"], log)  # fmt: skip
+        train_act(merged, out, args.steps, args.save_every, args.batch_size, args.lr, args.seed,
+                  log)  # fmt: skip
         timing.write_text(json.dumps({"train_s": time.monotonic() - t0}))
     return out, float(json.loads(timing.read_text())["train_s"])
 
@@ -80,15 +108,7 @@ def evaluate(model: Path, colour: str, args: argparse.Namespace, log: Path) -> l
     one success flag per episode."""
     step = model.parent.name
     out = args.work / "act" / "evals" / f"{step}_{colour}_s{args.held_out_seed}_n{args.held_out}"
-    info = out / "eval_info.json"
-    if not info.is_file():
-        run([str(BIN / "lerobot-eval"), f"--policy.path={model}", "--policy.device=cpu",
-             "--env.type=so100_tabletop", f"--env.task=pick_place({colour})",
-             "--env.image_stride=50",  # = n_action_steps: fresh cameras at every chunk
-             f"--eval.n_episodes={args.held_out}", "--eval.batch_size=1",
-             f"--seed={args.held_out_seed}", f"--output_dir={out}"], log)  # fmt: skip
-    (task,) = json.loads(info.read_text())["per_task"]
-    return [bool(s) for s in task["metrics"]["successes"]]
+    return eval_act(model, f"pick_place({colour})", args.held_out, args.held_out_seed, out, log)
 
 
 def main() -> None:

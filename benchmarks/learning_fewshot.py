@@ -15,6 +15,12 @@ Every step is the CLI a user runs, in a subprocess, skipped when its output exis
     `--lr`: the new demos teach, the old ones keep what the starter knew;
   - `scratch`: `--policy small` (random weights, its recipe) on the new demos only;
   - `starter`: no finetune, the shipped starter itself (the baseline);
+  - `act`: the peer, lerobot's ACT from scratch on the new demos only (`lerobot-train
+    --policy.type=act`, no pretrained ResNet offline, lr 1e-4, 50-step chunks executed whole),
+    `--act-steps` optimizer steps (about 6.5 s a step here at batch 8, so the default 90 is the
+    same 10 minutes of one core), scored by `lerobot-eval` through our env plugin on the same
+    held-out layouts (`benchmarks/learning_act.py`); it steps synchronously (a chunk, then the
+    next) and reads no instruction;
   (`--starter CKPT` puts another checkpoint in the starter's place in all three);
 - `eval --inference stock` of each on `--held-out` layouts of TASK from `--held-out-seed`
   (cached as `WORK/evals/<arm>_n<N>_s<seed>_n<n>.json`, with `_g<G>_<AGGREGATE>` added when
@@ -41,9 +47,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # benchmarks.learning_starter
 
+from benchmarks.learning_act import eval_act, train_act  # noqa: E402
 from benchmarks.learning_starter import CLI, RESULTS, run  # noqa: E402
 
-ARMS = ("starter", "finetune", "replay", "scratch")
+ARMS = ("starter", "finetune", "replay", "scratch", "act")
 
 
 def train(arm: str, n: int, demos: Path, args: argparse.Namespace, log: Path) -> tuple[str, float]:
@@ -52,7 +59,11 @@ def train(arm: str, n: int, demos: Path, args: argparse.Namespace, log: Path) ->
         return args.starter, 0.0
     out = args.work / f"{arm}_n{n}"
     timing = args.work / f"{arm}_n{n}_train_s.json"
-    if not timing.is_file():
+    if arm == "act" and not timing.is_file():
+        t0 = time.monotonic()
+        train_act(demos, out, args.act_steps, 0, 8, 1e-4, 1000, log)
+        timing.write_text(json.dumps({"train_s": time.monotonic() - t0}))
+    elif not timing.is_file():
         data = [demos, *(args.replay if arm == "replay" else [])]
         base = ["--policy", "small" if arm == "scratch" else args.starter]
         lr = [] if arm == "scratch" else ["--lr", f"{args.lr:g}"]
@@ -74,6 +85,13 @@ def settings_tag(args: argparse.Namespace) -> str:
 
 
 def evaluate(arm: str, n: int, policy: str, args: argparse.Namespace, log: Path) -> dict:
+    """`eval`'s JSON report of `policy` on the held-out layouts (cached); for `act`, the same
+    keys from `lerobot-eval` (which tells no lifted cube: `lifted` None in every episode)."""
+    if arm == "act":
+        out = args.work / "evals" / f"act_n{n}_s{args.held_out_seed}_n{args.held_out}"
+        wins = eval_act(Path(policy), args.task, args.held_out, args.held_out_seed, out, log)
+        per_episode = [{"success": w, "lifted": None} for w in wins]
+        return {"successes": sum(wins), "episodes": len(wins), "per_episode": per_episode}
     name = f"{arm}_n{n}_s{args.held_out_seed}_n{args.held_out}{settings_tag(args)}.json"
     cache = args.work / "evals" / name
     if not cache.is_file():
@@ -140,6 +158,7 @@ def main() -> None:
     )
     ap.add_argument("--replay", type=Path, nargs="*", default=[], help="datasets for `replay`")
     ap.add_argument("--steps", type=int, default=1500)
+    ap.add_argument("--act-steps", type=int, default=90, help="ACT's steps (~10 min here)")
     ap.add_argument("--lr", type=float, default=1e-4, help="peak lr from the starter")
     ap.add_argument("--held-out", type=int, default=20)
     ap.add_argument("--held-out-seed", type=int, default=5000)
@@ -172,7 +191,8 @@ def main() -> None:
             lifted = [e["lifted"] for e in r["per_episode"] if e["lifted"] is not None]
             row = {"arm": arm, "demos": n, "train_minutes": train_s / 60,
                    "success": r["successes"] / r["episodes"], "episodes": r["episodes"],
-                   "successes": r["successes"], "lifted": len(lifted)}  # fmt: skip
+                   "successes": r["successes"],
+                   "lifted": None if arm == "act" else len(lifted)}  # fmt: skip
             rows.append(row)
             print(f"{arm:8s} n={n:3d}: {r['successes']}/{r['episodes']} "
                   f"({train_s / 60:.1f} min)", flush=True)  # fmt: skip
@@ -185,8 +205,9 @@ def main() -> None:
     print(f"| arm | new demos | train min | {args.task} held-out success | cubes lifted |\n"
           "|---|---|---|---|---|")  # fmt: skip
     for r in rows:
+        lifted = "-" if r["lifted"] is None else r["lifted"]
         print(f"| {r['arm']} | {r['demos']} | {r['train_minutes']:.1f} | "
-              f"{r['successes']}/{r['episodes']} | {r['lifted']} |")  # fmt: skip
+              f"{r['successes']}/{r['episodes']} | {lifted} |")  # fmt: skip
 
 
 if __name__ == "__main__":
