@@ -12,6 +12,9 @@ would otherwise be scored at its card's, one without at the defaults). Each eval
 `WORK/evals/<run>_<step>_s<seed>_n<n>_g<G>_<AGG>_x<S>.json` and skipped when present (so a
 curve can be drawn while its runs still train), `--jobs` of them at once (or one on each of
 `--cores`), each pinned to its own core with one torch thread.
+ `--set NAME` scores every checkpoint on a held-out set of several tasks instead (`SETS`:
+`h50` is `pick_place` 6000-6049 split over the three colours, `stack` is `stack(red,blue)`
+5000-5049: the starter's table, `policy_table.py`), summed.
 
 Prints a table and writes `results/<name>.json` and `<name>.png`.
 
@@ -38,12 +41,28 @@ sys.path.insert(0, str(ROOT))  # benchmarks.learning_starter
 
 from benchmarks.learning_starter import CLI, RESULTS  # noqa: E402
 
+#: Held-out sets (`--set`, and `policy_table.py --sets`): (task, first seed, episodes) each.
+SETS: dict[str, list[tuple[str, int, int]]] = {
+    "h50": [("pick_place(red)", 6000, 17), ("pick_place(green)", 6017, 17),
+            ("pick_place(blue)", 6034, 16)],
+    "hb": [(f"pick_place({c})", 5000, 10) for c in ("red", "green", "blue")],
+    "hc": [("pick_place(red)", 7000, 17), ("pick_place(green)", 7017, 17),
+           ("pick_place(blue)", 7034, 16)],
+    "stack": [("stack(red,blue)", 5000, 50)],
+}  # fmt: skip
 
-def eval_cmd(policy: str, args: argparse.Namespace) -> list[str]:
-    return [*CLI, "eval", "--policy", policy, "--task", args.task, "--episodes",
-            str(args.episodes), "--seed", str(args.seed), "--inference", "stock", "--threshold",
-            f"{args.threshold:g}", "--aggregate", args.aggregate, "--noise-scale",
-            f"{args.noise_scale:g}", "--threads", "1", "--json"]  # fmt: skip
+
+def segments(args: argparse.Namespace) -> list[tuple[str, int, int]]:
+    """The (task, first seed, episodes) every checkpoint is scored on: `--set`'s, or one."""
+    return SETS[args.set] if args.set else [(args.task, args.seed, args.episodes)]
+
+
+def eval_cmd(policy: str, segment: tuple[str, int, int], args: argparse.Namespace) -> list[str]:
+    task, seed, episodes = segment
+    return [*CLI, "eval", "--policy", policy, "--task", task, "--episodes", str(episodes),
+            "--seed", str(seed), "--inference", "stock", "--threshold", f"{args.threshold:g}",
+            "--aggregate", args.aggregate, "--noise-scale", f"{args.noise_scale:g}",
+            "--threads", "1", "--json"]  # fmt: skip
 
 
 def run_cached(cmd: list[str], cache: Path, core: int) -> dict:
@@ -63,16 +82,25 @@ def run_cached(cmd: list[str], cache: Path, core: int) -> dict:
     return json.loads(cache.read_text())
 
 
-def evaluate(policy: str, cache: Path, core: int, args: argparse.Namespace) -> dict:
-    """One cached `eval` of `policy`, pinned to `core`."""
-    return run_cached(eval_cmd(policy, args), cache, core)
+def evaluate(policy: str, segment: tuple[str, int, int], cache: Path, core: int,
+             args: argparse.Namespace) -> dict:  # fmt: skip
+    """One cached `eval` of `policy` on `segment`, pinned to `core`."""
+    return run_cached(eval_cmd(policy, segment, args), cache, core)
+
+
+def cache_names(args: argparse.Namespace) -> list[str]:
+    """Each segment's part of an eval cache's name (one `--task`: no task in it)."""
+    settings = f"g{args.threshold:g}_{args.aggregate}_x{args.noise_scale:g}"
+    return [
+        f"{task + '_' if args.set else ''}s{seed}_n{n}_{settings}"
+        for task, seed, n in segments(args)
+    ]
 
 
 def points(args: argparse.Namespace) -> list[dict]:
-    """(run, step, minutes, policy, cache) of every checkpoint to score, the start first."""
-    tag = (
-        f"s{args.seed}_n{args.episodes}_g{args.threshold:g}_{args.aggregate}_x{args.noise_scale:g}"
-    )
+    """(run, step, minutes, policy, caches: one per segment) of every checkpoint to score, the
+    start first."""
+    tags = cache_names(args)
     starts = dict(s.split("=", 1) for s in args.start_policy)
     after = dict(s.split("=", 1) for s in args.continues)
     total_min = {label: float(seconds) / 60 for label, _, seconds in args.run}
@@ -91,13 +119,14 @@ def points(args: argparse.Namespace) -> list[dict]:
         if label in starts:
             slug = starts[label].replace("/", "_")
             out.append(dict(run=label, step=0, minutes=0.0, policy=starts[label],
-                            cache=args.work / "evals" / f"start_{slug}_{tag}.json"))  # fmt: skip
+                            caches=[args.work / "evals" / f"start_{slug}_{t}.json"
+                                    for t in tags]))  # fmt: skip
         for ck in ckpts:
             step = int(ck.name)
-            cache = args.work / "evals" / f"{label}_{step:06d}_{tag}.json"
+            caches = [args.work / "evals" / f"{label}_{step:06d}_{t}.json" for t in tags]
             minutes = offset + float(seconds) / 60 * step / last
             out.append(dict(run=label, step=step, minutes=minutes,
-                            policy=str(ck / "pretrained_model"), cache=cache))  # fmt: skip
+                            policy=str(ck / "pretrained_model"), caches=caches))  # fmt: skip
     return out
 
 
@@ -127,7 +156,9 @@ def plot(rows: list[dict], path: Path, title: str) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--task", required=True, help="task spec every checkpoint is scored on")
+    ap.add_argument("--task", help="task spec every checkpoint is scored on")
+    ap.add_argument("--set", choices=SETS, help="or a held-out set of several (overrides --task, "
+                    "--seed, --episodes)")  # fmt: skip
     ap.add_argument("--run", nargs=3, action="append", required=True,
                     metavar=("LABEL", "DIR", "TRAIN_S"),
                     help="a finetune's --out and its wall time [s]")  # fmt: skip
@@ -146,40 +177,54 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--work", type=Path, default=ROOT / "benchmarks" / "out" / "curve")
     ap.add_argument("--name", default="checkpoint_curve", help="results/<name>.json and .png")
     args = ap.parse_args(argv)
+    if not (args.task or args.set):
+        ap.error("give --task SPEC or --set NAME")
 
     todo = points(args)
     free_cores: queue.Queue[int] = queue.Queue()
     for core in args.cores or range(args.jobs):
         free_cores.put(core)
 
-    def on_a_free_core(p: dict) -> dict:  # never two evals on one core
+    def on_a_free_core(job: tuple[dict, int]) -> dict:  # never two evals on one core
+        p, i = job
         core = free_cores.get()
         try:
-            return evaluate(p["policy"], p["cache"], core, args)
+            return evaluate(p["policy"], segs[i], p["caches"][i], core, args)
         finally:
             free_cores.put(core)
 
+    segs = segments(args)
+    jobs = [(p, i) for p in todo for i in range(len(segs))]
     with ThreadPoolExecutor(free_cores.qsize()) as pool:
-        results = list(pool.map(on_a_free_core, todo))
+        done = list(pool.map(on_a_free_core, jobs))
+    results = [done[k : k + len(segs)] for k in range(0, len(done), len(segs))]
     rows = []
-    print(f"{args.task}, {args.episodes} held-out layouts from {args.seed}, g {args.threshold:g} "
-          f"{args.aggregate}, noise {args.noise_scale:g}")  # fmt: skip
+    where = ", ".join(f"{t} {n} from {s}" for t, s, n in segs)
+    print(f"held-out: {where}; g {args.threshold:g} {args.aggregate}, "
+          f"noise {args.noise_scale:g}")  # fmt: skip
     print(f"{'run':>16} {'step':>6} {'min':>6} {'success':>8} {'lifted instructed/any':>22}")
-    for p, r in zip(todo, results, strict=True):
-        g = r.get("grounding") or {}
+    for p, parts in zip(todo, results, strict=True):
+        grounding = [r.get("grounding") or {} for r in parts]
+        wins, total = sum(r["successes"] for r in parts), sum(r["episodes"] for r in parts)
         row = dict(run=p["run"], step=p["step"], minutes=round(p["minutes"], 2),
-                   policy=p["policy"], successes=r["successes"], episodes=r["episodes"],
-                   success_rate=r["success_rate"], lifted_instructed=g.get("right", 0),
-                   lifted_any=g.get("lifted", 0))  # fmt: skip
+                   policy=p["policy"], successes=wins, episodes=total,
+                   success_rate=wins / total,
+                   lifted_instructed=sum(g.get("right", 0) for g in grounding),
+                   lifted_any=sum(g.get("lifted", 0) for g in grounding))  # fmt: skip
         rows.append(row)
         print(f"{row['run']:>16} {row['step']:>6} {row['minutes']:>6.1f} "
               f"{row['successes']:>4}/{row['episodes']:<3} "
               f"{row['lifted_instructed']:>14}/{row['lifted_any']}")  # fmt: skip
     settings = {k: getattr(args, k) for k in ("task", "episodes", "seed", "threshold",
                                               "aggregate", "noise_scale")}  # fmt: skip
-    out = {**settings, "scored_by": " ".join(eval_cmd("POLICY", args)[2:]), "rows": rows}
+    if args.set:
+        settings.update(task=args.set, episodes=sum(n for _, _, n in segs), seed=None,
+                        segments=segs)  # fmt: skip
+    scored_by = [" ".join(eval_cmd("POLICY", seg, args)[2:]) for seg in segs]
+    out = {**settings, "scored_by": scored_by[0] if len(segs) == 1 else scored_by, "rows": rows}
     (RESULTS / f"{args.name}.json").write_text(json.dumps(out, indent=1))
-    title = (f"{args.task}: {args.episodes} held-out layouts, g {args.threshold:g} "
+    what = f"{args.set} ({where})" if args.set else args.task
+    title = (f"{what}: {sum(n for _, _, n in segs)} held-out layouts, g {args.threshold:g} "
              f"{args.aggregate}, noise {args.noise_scale:g}")  # fmt: skip
     plot(rows, RESULTS / f"{args.name}.png", title)
     print(f"wrote {RESULTS / args.name}.json and .png")

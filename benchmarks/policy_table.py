@@ -29,16 +29,7 @@ from queue import Queue
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # benchmarks.checkpoint_curve
 
-from benchmarks.checkpoint_curve import CLI, RESULTS, run_cached  # noqa: E402
-
-SETS: dict[str, list[tuple[str, int, int]]] = {  # (task, first seed, episodes)
-    "h50": [("pick_place(red)", 6000, 17), ("pick_place(green)", 6017, 17),
-            ("pick_place(blue)", 6034, 16)],
-    "hb": [(f"pick_place({c})", 5000, 10) for c in ("red", "green", "blue")],
-    "hc": [("pick_place(red)", 7000, 17), ("pick_place(green)", 7017, 17),
-           ("pick_place(blue)", 7034, 16)],
-    "stack": [("stack(red,blue)", 5000, 50)],
-}  # fmt: skip
+from benchmarks.checkpoint_curve import CLI, RESULTS, SETS, run_cached  # noqa: E402
 
 
 def instructed(task: str) -> str:
