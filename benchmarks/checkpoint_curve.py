@@ -12,7 +12,7 @@ would otherwise be scored at its card's, one without at the defaults). Each eval
 `WORK/evals/<run>_<step>_s<seed>_n<n>_g<G>_<AGG>_x<S>.json` and skipped when present (so a
 curve can be drawn while its runs still train), `--jobs` of them at once (or one on each of
 `--cores`), each pinned to its own core with one torch thread.
- `--set NAME` scores every checkpoint on a held-out set of several tasks instead (`SETS`:
+`--set NAME` scores every checkpoint on a held-out set of several tasks instead (`SETS`:
 `h50` is `pick_place` 6000-6049 split over the three colours, `stack` is `stack(red,blue)`
 5000-5049: the starter's table, `policy_table.py`), summed.
 
