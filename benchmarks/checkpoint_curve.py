@@ -223,8 +223,8 @@ def main(argv: list[str] | None = None) -> int:
     scored_by = [" ".join(eval_cmd("POLICY", seg, args)[2:]) for seg in segs]
     out = {**settings, "scored_by": scored_by[0] if len(segs) == 1 else scored_by, "rows": rows}
     (RESULTS / f"{args.name}.json").write_text(json.dumps(out, indent=1))
-    what = f"{args.set} ({where})" if args.set else args.task
-    title = (f"{what}: {sum(n for _, _, n in segs)} held-out layouts, g {args.threshold:g} "
+    what = ", ".join(f"{t} {s}-{s + n - 1}" for t, s, n in segs)
+    title = (f"{what}\n{sum(n for _, _, n in segs)} held-out layouts, g {args.threshold:g} "
              f"{args.aggregate}, noise {args.noise_scale:g}")  # fmt: skip
     plot(rows, RESULTS / f"{args.name}.png", title)
     print(f"wrote {RESULTS / args.name}.json and .png")
