@@ -33,6 +33,7 @@ import os
 import queue
 import subprocess
 import sys
+from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -80,6 +81,25 @@ def run_cached(cmd: list[str], cache: Path, core: int) -> dict:
             raise RuntimeError(f"{' '.join(pinned)} failed ({proc.returncode}); see {log}")
         cache.write_text(proc.stdout.strip().splitlines()[-1])
     return json.loads(cache.read_text())
+
+
+def on_free_cores[J, R](
+    jobs: Sequence[J], cores: Iterable[int], work: Callable[[J, int], R]
+) -> list[R]:
+    """`work(job, core)` for every job, results in order, one job at a time on each core."""
+    free: queue.Queue[int] = queue.Queue()
+    for core in cores:
+        free.put(core)
+
+    def on_a_free_core(job: J) -> R:
+        core = free.get()
+        try:
+            return work(job, core)
+        finally:
+            free.put(core)
+
+    with ThreadPoolExecutor(free.qsize()) as pool:
+        return list(pool.map(on_a_free_core, jobs))
 
 
 def evaluate(policy: str, segment: tuple[str, int, int], cache: Path, core: int,
@@ -181,22 +201,13 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("give --task SPEC or --set NAME")
 
     todo = points(args)
-    free_cores: queue.Queue[int] = queue.Queue()
-    for core in args.cores or range(args.jobs):
-        free_cores.put(core)
-
-    def on_a_free_core(job: tuple[dict, int]) -> dict:  # never two evals on one core
-        p, i = job
-        core = free_cores.get()
-        try:
-            return evaluate(p["policy"], segs[i], p["caches"][i], core, args)
-        finally:
-            free_cores.put(core)
-
     segs = segments(args)
     jobs = [(p, i) for p in todo for i in range(len(segs))]
-    with ThreadPoolExecutor(free_cores.qsize()) as pool:
-        done = list(pool.map(on_a_free_core, jobs))
+    done = on_free_cores(
+        jobs, args.cores or range(args.jobs),
+        lambda job, core: evaluate(job[0]["policy"], segs[job[1]], job[0]["caches"][job[1]],
+                                   core, args),
+    )  # fmt: skip
     results = [done[k : k + len(segs)] for k in range(0, len(done), len(segs))]
     rows = []
     where = ", ".join(f"{t} {n} from {s}" for t, s, n in segs)

@@ -21,15 +21,13 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from concurrent.futures import ThreadPoolExecutor
 from math import comb
 from pathlib import Path
-from queue import Queue
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # benchmarks.checkpoint_curve
 
-from benchmarks.checkpoint_curve import CLI, RESULTS, SETS, run_cached  # noqa: E402
+from benchmarks.checkpoint_curve import CLI, RESULTS, SETS, on_free_cores, run_cached  # noqa: E402
 
 
 def instructed(task: str) -> str:
@@ -77,19 +75,9 @@ def main() -> None:
     if args.baseline is not None and args.baseline not in policies:
         ap.error(f"--baseline {args.baseline!r} names no --policy label ({list(policies)})")
     jobs = [(label, spec) for label in policies for s in args.sets for spec in SETS[s]]
-    free: Queue[int] = Queue()
-    for core in args.cores:
-        free.put(core)
-
-    def on_a_free_core(label: str, spec: tuple[str, int, int]) -> dict:
-        core = free.get()
-        try:
-            return evaluate(label, policies[label], spec, core, args)
-        finally:
-            free.put(core)
-
-    with ThreadPoolExecutor(len(args.cores)) as pool:
-        done = list(pool.map(lambda job: on_a_free_core(*job), jobs))
+    done = on_free_cores(
+        jobs, args.cores, lambda job, core: evaluate(job[0], policies[job[0]], job[1], core, args)
+    )
     results = dict(zip(jobs, done, strict=True))
     rows = []
     for label, policy in policies.items():
