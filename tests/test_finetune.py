@@ -362,3 +362,87 @@ def test_finetune_gives_a_pretrain_base_its_recipe(tmp_path: Path) -> None:
     assert recipe_for(str(tmp_path / "pv")) is PRETRAINED
     assert recipe_for(str(tmp_path / "run" / "pretrained_model")) is DEFAULT
     assert recipe_for("starter") is FEW_SHOT and recipe_for("tiny") is DEFAULT
+
+
+def test_which_stats_a_finetune_normalises_with_by_default_and_what_is_refused(
+    tmp_path: Path,
+) -> None:
+    """A base that learned actions here keeps its stats; from scratch, the Hub or a pretrain
+    output the demos' are used (lerobot's choice); asking a base with no stats of its own to
+    keep them is refused with why."""
+    from policy.train.job import FinetuneError
+
+    def norm(policy: str, **kw) -> str:
+        request = FinetuneRequest((Path("d"),), policy, 1, 1, tmp_path / "o", **kw)
+        return request.resolved_norm_stats
+
+    assert norm("starter") == norm(str(tmp_path / "run")) == "base"
+    assert norm("tiny") == norm("small") == norm("lerobot/smolvla_base") == "demos"
+    (tmp_path / "pre" / "pretrained_model").mkdir(parents=True)
+    (tmp_path / "pre" / "pretrain.json").write_text("{}")
+    assert norm(str(tmp_path / "pre")) == "demos"
+    assert norm("starter", norm_stats="demos") == "demos"
+    for policy in ("tiny", "lerobot/smolvla_base"):
+        with pytest.raises(FinetuneError, match="no local stats to keep"):
+            norm(policy, norm_stats="base")
+    with pytest.raises(FinetuneError, match="norm_stats must be one of"):
+        norm("starter", norm_stats="mine")
+
+
+def test_use_base_stats_rewrites_only_the_snapshot_and_keeps_what_it_replaced(
+    tmp_path: Path, cache: Path
+) -> None:
+    from policy.features import ACTION, STATE
+    from policy.smolvla.offline import build_random_pretrained
+    from policy.train.norm import StatsMismatch, base_stats, use_base_stats
+
+    snap = write_dataset(tmp_path / "data", "snap", episodes=1, ticks=6)
+    before = json.loads((snap / "meta" / "stats.json").read_text())
+    base = build_random_pretrained(tmp_path / "base", "tiny", cache_dir=cache)
+    use_base_stats(base, snap)
+    after = json.loads((snap / "meta" / "stats.json").read_text())
+    kept = base_stats(base)
+    for key in (STATE, ACTION):
+        assert after[key]["mean"] == kept[key]["mean"] != before[key]["mean"]
+        assert after[key]["std"] == kept[key]["std"]
+    assert after["observation.images.top"] == before["observation.images.top"]
+    source = json.loads((snap / "meta" / "stats_source.json").read_text())
+    assert source["stats"] == "base" and source["replaced"][STATE] == before[STATE]
+    other = write_dataset(tmp_path / "data", "seven", episodes=1, ticks=6)
+    stats = json.loads((other / "meta" / "stats.json").read_text())
+    stats[STATE]["mean"] = [0.0] * 7
+    (other / "meta" / "stats.json").write_text(json.dumps(stats))
+    with pytest.raises(StatsMismatch, match="shape"):
+        use_base_stats(base, other)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("norm_stats", [None, "demos"])
+def test_a_finetune_from_a_checkpoint_keeps_its_stats_unless_asked_for_the_demos(
+    dataset: Path, cache: Path, tmp_path: Path, norm_stats: str | None
+) -> None:
+    """lerobot-train normalises with the training data's stats; from a checkpoint base the
+    new checkpoint has the base's (ten demos would shift every joint: `policy.train.norm`),
+    with `norm_stats='demos'` the dataset's; the user's dataset is never rewritten."""
+    from policy.features import ACTION, STATE
+    from policy.smolvla.offline import build_random_pretrained
+    from policy.train.norm import base_stats
+
+    base = build_random_pretrained(tmp_path / "base", "tiny", cache_dir=cache)
+    recorded = (dataset / "meta" / "stats.json").read_text()
+    out = tmp_path / "run"
+    request = _request(
+        (dataset,), out, cache, policy=str(base), steps=1, batch_size=1, norm_stats=norm_stats
+    )
+    job = FinetuneJob(request, lock_path=tmp_path / "lock")
+    job.start()
+    p = job.wait(600)
+    assert p.state == "done", f"{p.error}\n" + "\n".join(p.log_tail)
+    assert (dataset / "meta" / "stats.json").read_text() == recorded
+    demos = json.loads(recorded)
+    want = base_stats(base) if norm_stats is None else demos
+    got = base_stats(p.checkpoint)
+    for key in (STATE, ACTION):
+        assert np.allclose(got[key]["mean"], want[key]["mean"], atol=1e-4)
+        assert np.allclose(got[key]["std"], want[key]["std"], atol=1e-4)
+    assert not np.allclose(base_stats(base)[STATE]["mean"], demos[STATE]["mean"], atol=1e-2)

@@ -65,6 +65,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="train the VLM (vision encoder and SmolLM layers) too, or freeze it (default: the "
         "base's own)",
     )
+    p.add_argument(
+        "--norm-stats",
+        choices=("base", "demos"),
+        default=None,
+        help="normalise state and action with the base checkpoint's stats, or with the demos' "
+        "(lerobot's own choice; default: base for the starter or a finetuned PATH, demos "
+        "from scratch, the Hub or a pretrain output)",
+    )
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="new run directory")
     p.add_argument("--save-freq", type=int, default=0, help="steps between checkpoints (0: ~4)")
     p.add_argument(
@@ -134,6 +142,7 @@ def run(args: argparse.Namespace) -> int:
             out_dir=args.out,
             lr=args.lr,
             train_backbone=args.train_backbone,
+            norm_stats=args.norm_stats,
             save_freq=args.save_freq,
             device=args.device or _default_device(),
             num_processes=args.num_processes,

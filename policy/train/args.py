@@ -13,11 +13,11 @@ from pathlib import Path
 from typing import Final
 
 import numpy as np
-from safetensors.numpy import load_file
 
 from policy.features import ACTION, STATE
 from policy.smolvla.checkpoint import CheckpointMismatch, is_hub_id, read_config, resolve_checkpoint
 from policy.smolvla.offline import POLICY_SETTINGS, SIZES, build_smolvlm_dir
+from policy.train.norm import processor_stats
 from policy.train.recipe import recipe_for
 
 #: Bases `finetune` trains from scratch (random weights on a locally built SmolVLM).
@@ -61,21 +61,13 @@ def base_checkpoint(policy: str, cache_dir: Path | None) -> Path:
     return resolve_checkpoint(policy)
 
 
-def _processor_stats(ckpt: Path, which: str) -> dict[str, np.ndarray]:
-    spec = json.loads((ckpt / f"policy_{which}.json").read_text())
-    out: dict[str, np.ndarray] = {}
-    for step in spec.get("steps", []):
-        if "state_file" in step:
-            out.update(load_file(str(ckpt / step["state_file"])))
-    return out
-
-
 def check_trained_stats(ckpt: Path, dataset_root: Path) -> None:
     """The checkpoint normalizes state and action with the dataset's mean/std (lerobot#1763
-    made this silently false once); `CheckpointMismatch` if not."""
+    made this silently false once; the snapshot's, which hold the base's under
+    `policy.train.norm`); `CheckpointMismatch` if not."""
     ds = json.loads((dataset_root / "meta" / "stats.json").read_text())
-    pre = _processor_stats(ckpt, "preprocessor")
-    post = _processor_stats(ckpt, "postprocessor")
+    pre = processor_stats(ckpt, "preprocessor")
+    post = processor_stats(ckpt, "postprocessor")
     for key, stats in ((STATE, pre), (ACTION, post)):
         for stat in ("mean", "std"):
             got = stats.get(f"{key}.{stat}")

@@ -9,10 +9,11 @@ snapshots. `cancel()` terminates the group; the checkpoints saved before stay in
 (`app/cli/finetune.py`) and the UI panel use this same class. Bases: `tiny` (a tiny SmolVLA
 from scratch on a locally built SmolVLM), a checkpoint PATH (`--policy.path`), or a Hub id
 (online only). lerobot 0.6.1 normalizes with the training dataset's stats also when finetuning
-from a path (the lerobot#1763 fix); after training the checkpoint's action stats are compared
-with the dataset's, loudly. A base whose card names async settings (the starter: g and the
-aggregate it was measured at) passes them on: each checkpoint saved gets a `card.json` naming
-them, so a finetuned starter runs, and is evaluated, as its base does.
+from a path (the lerobot#1763 fix); a local checkpoint base keeps its own instead, written
+into the snapshot (`policy.train.norm`, `norm_stats`); after training the checkpoint's action
+stats are compared with the snapshot's, loudly. A base whose card names async settings (the
+starter: g and the aggregate it was measured at) passes them on: each checkpoint saved gets a
+`card.json` naming them, so a finetuned starter runs, and is evaluated, as its base does.
 """
 
 from __future__ import annotations
@@ -51,6 +52,8 @@ from policy.train.data import (
     repair_last_link,
 )
 from policy.train.lock import FinetuneBusy, FinetuneLock, finetune_running, signal_group
+from policy.train.norm import NORM_STATS, NormStats, base_stats, use_base_stats
+from policy.train.recipe import is_pretrain_base
 from policy.train.trainer import ENV_TYPE, exact_step, parse_eval, parse_step, trainer_command
 
 STATES: Final = ("idle", "preparing", "running", "done", "failed", "cancelled")
@@ -70,6 +73,10 @@ class FinetuneRequest:
     #: Train the VLM too (SigLIP and the SmolLM layers), not only the action expert: True
     #: unfreezes it, False freezes it, None keeps the base's (its recipe or its config).
     train_backbone: bool | None = None
+    #: What state and action are normalised with (`policy.train.norm`): `base` keeps a
+    #: checkpoint base's stats, `demos` takes the datasets' (lerobot's default); None: `base`
+    #: for the starter or a finetuned PATH, `demos` from scratch, the Hub or a `pretrain` base.
+    norm_stats: NormStats | None = None
     save_freq: int = 0  # [steps] between checkpoints; 0 = about 4 per run
     log_freq: int = 1  # [steps] between log lines (each gives a loss point)
     device: str = "cpu"
@@ -100,6 +107,23 @@ class FinetuneRequest:
             )
         if self.eval_freq and self.eval_task is None:
             raise FinetuneError("an in-training evaluation needs a task, e.g. pick_place(red)")
+        if self.norm_stats is not None and self.norm_stats not in NORM_STATS:
+            raise FinetuneError(f"norm_stats must be one of {NORM_STATS}, got {self.norm_stats!r}")
+        if self.norm_stats == "base" and (self.policy in SCRATCH_BASES or is_hub_id(self.policy)):
+            raise FinetuneError(
+                f"base {self.policy!r} has no local stats to keep (from scratch, or on the Hub "
+                "for another robot); use norm_stats 'demos'"
+            )
+
+    @property
+    def resolved_norm_stats(self) -> NormStats:
+        """`norm_stats`, or the base's default: `base` for a checkpoint that learned actions
+        under its stats (the starter, a finetune's PATH); `demos` from scratch, from the Hub
+        (another robot's) and from a `pretrain` output (its action expert never trained)."""
+        if self.norm_stats is not None:
+            return self.norm_stats
+        fresh = self.policy in SCRATCH_BASES or is_hub_id(self.policy)
+        return "demos" if fresh or is_pretrain_base(self.policy) else "base"
 
     @property
     def checkpoint_every(self) -> int:
@@ -220,6 +244,8 @@ class FinetuneJob:
             check_chunk(infos, int(config.get("chunk_size", 50)))
             self.base_async = read_async_settings(base)
             self.base_noise = read_noise_scale(base)
+            if req.resolved_norm_stats == "base":
+                base_stats(base)  # StatsMismatch now, not after the snapshot
             rename = {IMAGE_PREFIX + c: k for c, k in mapping.items() if k != IMAGE_PREFIX + c}
         self._lock.acquire(f"pid {os.getpid()}, out {req.out_dir}")
         try:
@@ -295,6 +321,9 @@ class FinetuneJob:
                     root = copy_dataset(infos[0].root, self.merged_root)
                 else:
                     root = merge_datasets(infos, self.merged_root)
+            if req.resolved_norm_stats == "base":  # the snapshot's stats, never the user's
+                use_base_stats(base_checkpoint(req.policy, req.cache_dir), root)
+                self._tail.append(f"normalising with the base's stats ({req.policy})")
             if self._cancel.is_set():
                 self._set(state="cancelled")
                 return

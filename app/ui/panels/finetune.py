@@ -248,7 +248,12 @@ class FinetunePanel:
         self.job, self._task_text = job, self._ds_tasks.get(names[0], ("",))[0]
         self._loss_sent: tuple[int, int] = (-1, -1)
         self.start_button.disabled, self.cancel_button.disabled = True, False
-        self._notify("info", f"Finetune started: {len(names)} dataset(s), {request.steps} steps")
+        norm = "the base's" if request.resolved_norm_stats == "base" else "the demos'"
+        self._notify(
+            "info",
+            f"Finetune started: {len(names)} dataset(s), {request.steps} steps, "
+            f"normalised with {norm} stats",
+        )
         threading.Thread(
             target=self._watch, args=(job,), name="finetune-watch", daemon=True
         ).start()
