@@ -14,7 +14,8 @@ curve can be drawn while its runs still train), `--jobs` of them at once (or one
 `--cores`), each pinned to its own core with one torch thread.
 `--set NAME` scores every checkpoint on a held-out set of several tasks instead (`SETS`:
 `h50` is `pick_place` 6000-6049 split over the three colours, `stack` is `stack(red,blue)`
-5000-5049: the starter's table, `policy_table.py`), summed.
+5000-5049: the starter's table, `policy_table.py`; `zone` and `zone_fresh` are `zone(red)`
+5000-5049 and 8000-8049, the few-shot table's), summed.
 
 Prints a table and writes `results/<name>.json` and `<name>.png`.
 
@@ -50,6 +51,8 @@ SETS: dict[str, list[tuple[str, int, int]]] = {
     "hc": [("pick_place(red)", 7000, 17), ("pick_place(green)", 7017, 17),
            ("pick_place(blue)", 7034, 16)],
     "stack": [("stack(red,blue)", 5000, 50)],
+    "zone": [("zone(red)", 5000, 50)],  # the few-shot table's (learning_fewshot.py)
+    "zone_fresh": [("zone(red)", 8000, 50)],
 }  # fmt: skip
 
 

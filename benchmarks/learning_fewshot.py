@@ -21,7 +21,9 @@ Every step is the CLI a user runs, in a subprocess, skipped when its output exis
     same 10 minutes of one core), scored by `lerobot-eval` through our env plugin on the same
     held-out layouts (`benchmarks/learning_act.py`); it steps synchronously (a chunk, then the
     next) and reads no instruction;
-  (`--starter CKPT` puts another checkpoint in the starter's place in all three);
+  (`--starter CKPT` puts another checkpoint in the starter's place in all three;
+  `--norm-stats base|demos` is passed to `finetune` in `finetune` and `replay`: the starter's
+  normalisation stats, the default since the twentieth session, or the demos', lerobot's);
 - `eval --inference stock` of each on `--held-out` layouts of TASK from `--held-out-seed`
   (cached as `WORK/evals/<arm>_n<N>_s<seed>_n<n>.json`, with `_g<G>_<AGGREGATE>` added when
   the settings below are not the defaults), every arm at the same async settings
@@ -67,6 +69,8 @@ def train(arm: str, n: int, demos: Path, args: argparse.Namespace, log: Path) ->
         data = [demos, *(args.replay if arm == "replay" else [])]
         base = ["--policy", "small" if arm == "scratch" else args.starter]
         lr = [] if arm == "scratch" else ["--lr", f"{args.lr:g}"]
+        if arm != "scratch" and args.norm_stats:
+            lr += ["--norm-stats", args.norm_stats]
         t0 = time.monotonic()
         run([*CLI, "finetune", *(a for d in data for a in ("--dataset", str(d))), *base, *lr,
              "--steps", str(args.steps), "--save-freq", str(args.steps), "--out", str(out),
@@ -160,6 +164,11 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=1500)
     ap.add_argument("--act-steps", type=int, default=90, help="ACT's steps (~10 min here)")
     ap.add_argument("--lr", type=float, default=1e-4, help="peak lr from the starter")
+    ap.add_argument(
+        "--norm-stats", choices=("base", "demos"), default=None,
+        help="`finetune --norm-stats` of the finetune and replay arms (default: finetune's, "
+        "base: the starter's stats)",
+    )  # fmt: skip
     ap.add_argument("--held-out", type=int, default=20)
     ap.add_argument("--held-out-seed", type=int, default=5000)
     ap.add_argument("--threshold", type=float, default=0.7, help="every eval's async g")

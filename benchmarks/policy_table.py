@@ -10,7 +10,8 @@ one at a time on each of `--cores`, pinned to it with one torch thread.
 
 Sets (`--sets`): `h50` pick_place 6000-6049 (red 6000-6016, green 6017-6033, blue 6034-6049),
 `hb` 5000-5009 of each colour, `hc` fresh 7000-7049 (split as h50), `stack` stack(red,blue)
-5000-5049. Prints a table; writes `results/<name>.json`.
+5000-5049, `zone` and `zone_fresh` zone(red) 5000-5049 and 8000-8049. Prints a table; writes
+`results/<name>.json`.
 
     .venv/bin/python benchmarks/policy_table.py --policy first=/tmp/first_starter \\
         --policy starter=starter --baseline first --cores 0 1 --name starter_both
@@ -100,7 +101,7 @@ def main() -> None:
         if base is not None and row is not base:
             row["paired_vs_baseline"] = {
                 part: paired(row["outcome"], base["outcome"], part)
-                for part in ("pick_place", "stack", "all")
+                for part in ("pick_place", "stack", "zone", "all")
             }
     print("| policy | " + " | ".join(args.sets) + " | paired vs baseline (only this / only it) |")
     print("|---" * (len(args.sets) + 2) + "|")

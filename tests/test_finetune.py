@@ -389,6 +389,20 @@ def test_which_stats_a_finetune_normalises_with_by_default_and_what_is_refused(
         norm("starter", norm_stats="mine")
 
 
+def test_the_starter_finetunes_at_its_few_shot_lr_unless_told() -> None:
+    """The starter's config keeps the 3e-4 it was trained at; its few-shot recipe passes 1e-4
+    (which kept 31 of 50 pick_place layouts against 24 at 3e-4, and taught zone(red) 23/50
+    against 10/50); a PATH keeps its own, a scratch base gets its recipe's from `base_args`."""
+    from policy.train.recipe import FEW_SHOT
+
+    def lr(policy: str, **kw) -> float | None:
+        return FinetuneRequest((Path("d"),), policy, 1, 1, Path("o"), **kw).resolved_lr
+
+    assert FEW_SHOT.lr == 1e-4 and lr("starter") == FEW_SHOT.lr
+    assert lr("starter", lr=3e-4) == 3e-4
+    assert lr("tiny") is None and lr("/some/run") is None
+
+
 def test_use_base_stats_rewrites_only_the_snapshot_and_keeps_what_it_replaced(
     tmp_path: Path, cache: Path
 ) -> None:

@@ -56,7 +56,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--lr",
         type=float,
         default=None,
-        help="peak learning rate (default: the base's; a checkpoint keeps the one it had)",
+        help=f"peak learning rate (default: the base's recipe, {FEW_SHOT.lr:g} for starter; a "
+        "checkpoint PATH keeps the one it had)",
     )
     p.add_argument(
         "--train-backbone",

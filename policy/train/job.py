@@ -53,7 +53,7 @@ from policy.train.data import (
 )
 from policy.train.lock import FinetuneBusy, FinetuneLock, finetune_running, signal_group
 from policy.train.norm import NORM_STATS, NormStats, base_stats, use_base_stats
-from policy.train.recipe import is_pretrain_base
+from policy.train.recipe import FEW_SHOT, is_pretrain_base
 from policy.train.trainer import ENV_TYPE, exact_step, parse_eval, parse_step, trainer_command
 
 STATES: Final = ("idle", "preparing", "running", "done", "failed", "cancelled")
@@ -69,7 +69,7 @@ class FinetuneRequest:
     steps: int
     batch_size: int
     out_dir: Path
-    lr: float | None = None  # peak learning rate; None = the base's (its recipe or its config)
+    lr: float | None = None  # peak learning rate; None = the base's (`resolved_lr`)
     #: Train the VLM too (SigLIP and the SmolLM layers), not only the action expert: True
     #: unfreezes it, False freezes it, None keeps the base's (its recipe or its config).
     train_backbone: bool | None = None
@@ -114,6 +114,15 @@ class FinetuneRequest:
                 f"base {self.policy!r} has no local stats to keep (from scratch, or on the Hub "
                 "for another robot); use norm_stats 'demos'"
             )
+
+    @property
+    def resolved_lr(self) -> float | None:
+        """`lr`, or the shipped starter's few-shot recipe's (`FEW_SHOT.lr`: its config keeps
+        the 3e-4 it was trained at, which undoes more of it); None: the base's own (a recipe's
+        for a base from scratch, a checkpoint's config)."""
+        if self.lr is not None:
+            return self.lr
+        return FEW_SHOT.lr if self.policy == "starter" else None
 
     @property
     def resolved_norm_stats(self) -> NormStats:
@@ -253,8 +262,8 @@ class FinetuneJob:
         except Exception:
             self._lock.release()
             raise
-        if req.lr is not None:  # after the base's own (the last value wins)
-            args.append(f"--policy.optimizer_lr={req.lr:g}")
+        if req.resolved_lr is not None:  # after the base's own (the last value wins)
+            args.append(f"--policy.optimizer_lr={req.resolved_lr:g}")
         args += backbone_args(req.train_backbone)
         if rename:
             args.append(f"--rename_map={json.dumps(rename)}")

@@ -4,10 +4,12 @@ lerobot 0.6.1's trainer normalises `observation.state` and `action` with the tra
 `meta/stats.json`, also when it finetunes a checkpoint (the lerobot#1763 fix: right for a base
 pretrained on other robots, like `lerobot/smolvla_base`). A base trained here on the same arm,
 in the same units (SO-100: 5 x [deg], gripper [0..100]), already has stats from hundreds of
-demos; ten new demos give a narrower, shifted estimate (the pan's mean moves by half a std on
-`pick_place`), and every input and output of the pretrained network moves with it. Measured on
-the starter with no training at all, only its stats swapped for 10 new `pick_place` demos':
-held-out success fell from 13/17 to 6/17 on red (benchmarks/README.md, "twentieth session").
+demos; ten new demos give another estimate (on 10 `pick_place` demos the pan's mean moves by
+0.44 of the starter's std, the wrist roll's std shrinks to 0.69 of it), and every input and
+output of the pretrained network moves with it. The starter with no training at all, only its
+stats swapped for those demos' (`benchmarks/norm_swap.py`), scored 23/50 held-out layouts
+against its own 40/50, and 10/50 against 28/50 on `stack` (benchmarks/README.md, "twentieth
+session").
 
 `use_base_stats(ckpt, root)` writes the base's state and action stats into a finetune's own
 dataset snapshot (`<out>.dataset`, never the user's dataset) before `lerobot-train` reads it,

@@ -57,11 +57,14 @@ SMALL: Final = Recipe(steps=6000, train_backbone=True, step_s=0.30)
 #: lerobot-train keeps the base's own settings (lr 1e-3, vision encoder frozen); this gives the
 #: steps and batch size the Finetune panel starts from and the time it expects.
 PRETRAINED: Final = Recipe(steps=6000, step_s=0.33)
-#: Few-shot from the shipped starter (`finetune --policy starter`, its settings kept: the VLM
-#: trained too, lr 3e-4; `--no-train-backbone` freezes it): at most 10 minutes of one core.
-#: On 10 demos of `zone(red)`, a place the starter was never shown, it took held-out success
-#: from 0 to 28% (30% on fresh layouts; benchmarks/README.md, "seventeenth session").
-FEW_SHOT: Final = Recipe(steps=1500, step_s=0.33)
+#: Few-shot from the shipped starter (`finetune --policy starter`): 1500 steps at lr 1e-4 (its
+#: config's own 3e-4, what it was trained at, is passed over: `FinetuneRequest.resolved_lr`),
+#: the VLM trained too (`--no-train-backbone` freezes it), the starter's normalisation stats
+#: kept (`policy.train.norm`): about 9 minutes of one quiet core. On 10 demos of `zone(red)`,
+#: a place the starter was never shown, it took held-out success from 0 to 46% (lr 3e-4: 20%);
+#: on 10 new demos of `pick_place`, a task it does, it keeps 62% of layouts against its 80%
+#: (lr 3e-4: 48%) (benchmarks/README.md, "twentieth session").
+FEW_SHOT: Final = Recipe(steps=1500, lr=1e-4, step_s=0.33)
 RECIPES: Final = {"tiny": DEFAULT, "small": SMALL, "starter": FEW_SHOT}
 
 

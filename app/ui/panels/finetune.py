@@ -249,9 +249,10 @@ class FinetunePanel:
         self._loss_sent: tuple[int, int] = (-1, -1)
         self.start_button.disabled, self.cancel_button.disabled = True, False
         norm = "the base's" if request.resolved_norm_stats == "base" else "the demos'"
+        lr = "the base's lr" if request.resolved_lr is None else f"lr {request.resolved_lr:g}"
         self._notify(
             "info",
-            f"Finetune started: {len(names)} dataset(s), {request.steps} steps, "
+            f"Finetune started: {len(names)} dataset(s), {request.steps} steps, {lr}, "
             f"normalised with {norm} stats",
         )
         threading.Thread(
