@@ -216,6 +216,7 @@ class FinetuneJob:
         self.base_async: AsyncConfig | None = None
         #: The flow-matching noise scale the base's card recommends; inherited the same way.
         self.base_noise: float | None = None
+        self.base_ckpt: Path | None = None  # a checkpoint base's local dir, once resolved
 
     # ---- control ------------------------------------------------------------------------
     def start(self) -> None:
@@ -247,7 +248,7 @@ class FinetuneJob:
                 if c in infos[0].cameras
             }
         elif req.policy not in SCRATCH_BASES:
-            base = base_checkpoint(req.policy, req.cache_dir)
+            base = self.base_ckpt = base_checkpoint(req.policy, req.cache_dir)
             config = read_config(base)
             mapping = check_features(config, infos[0].cameras)
             check_chunk(infos, int(config.get("chunk_size", 50)))
@@ -330,8 +331,8 @@ class FinetuneJob:
                     root = copy_dataset(infos[0].root, self.merged_root)
                 else:
                     root = merge_datasets(infos, self.merged_root)
-            if req.resolved_norm_stats == "base":  # the snapshot's stats, never the user's
-                use_base_stats(base_checkpoint(req.policy, req.cache_dir), root)
+            if req.resolved_norm_stats == "base" and self.base_ckpt is not None:
+                use_base_stats(self.base_ckpt, root)  # the snapshot's stats, never the user's
                 self._tail.append(f"normalising with the base's stats ({req.policy})")
             if self._cancel.is_set():
                 self._set(state="cancelled")
