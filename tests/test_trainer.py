@@ -8,7 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from policy.train.job import FinetuneError, FinetuneJob, FinetuneRequest, eval_args
+from policy.train.job import FinetuneError, FinetuneJob, FinetuneRequest
+from policy.train.request import eval_args
 from policy.train.trainer import parse_eval, parse_step, trainer_command
 from tests.test_train_offline import write_dataset
 

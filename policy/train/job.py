@@ -1,10 +1,11 @@
 """A SmolVLA finetune as a job: lerobot's trainer (`lerobot-train`) in a subprocess, offline.
 
-`FinetuneJob(request).start()` checks the datasets (no episodes -> `NoEpisodesError`) and the
-base, takes the one-finetune-at-a-time lock (else `FinetuneBusy`), snapshots the datasets
-under their writer locks into `<out>.dataset` (one is copied, several merged), so episodes
-saved into them later, or a trash, cannot change the run, then runs `lerobot-train` on the
-snapshot in its own process group and parses its log (`step:N ... loss:X`) into `progress()`
+`FinetuneJob(request).start()` (what to train: `policy.train.request.FinetuneRequest`)
+checks the datasets (no episodes -> `NoEpisodesError`) and the base, takes the
+one-finetune-at-a-time lock (else `FinetuneBusy`), snapshots the datasets under their writer
+locks into `<out>.dataset` (one is copied, several merged), so episodes saved into them later,
+or a trash, cannot change the run, then runs `lerobot-train` on the snapshot in its own
+process group and parses its log (`step:N ... loss:X`) into `progress()`
 snapshots. `cancel()` terminates the group; the checkpoints saved before stay intact. The CLI
 (`app/cli/finetune.py`) and the UI panel use this same class. Bases: `tiny` (a tiny SmolVLA
 from scratch on a locally built SmolVLM), a checkpoint PATH (`--policy.path`), or a Hub id
@@ -52,91 +53,11 @@ from policy.train.data import (
     repair_last_link,
 )
 from policy.train.lock import FinetuneBusy, FinetuneLock, finetune_running, signal_group
-from policy.train.norm import NORM_STATS, NormStats, base_stats, use_base_stats
-from policy.train.recipe import FEW_SHOT, is_pretrain_base
-from policy.train.trainer import ENV_TYPE, exact_step, parse_eval, parse_step, trainer_command
+from policy.train.norm import base_stats, use_base_stats
+from policy.train.request import FinetuneRequest, backbone_args, eval_args
+from policy.train.trainer import exact_step, parse_eval, parse_step, trainer_command
 
 STATES: Final = ("idle", "preparing", "running", "done", "failed", "cancelled")
-
-
-@dataclass(frozen=True)
-class FinetuneRequest:
-    """What to train: `datasets` dirs, the base `policy` (`tiny` | PATH | HUB_ID), `steps`
-    optimizer steps at `batch_size`, into the new run dir `out_dir`."""
-
-    datasets: tuple[Path, ...]
-    policy: str
-    steps: int
-    batch_size: int
-    out_dir: Path
-    lr: float | None = None  # peak learning rate; None = the base's (`resolved_lr`)
-    #: Train the VLM too (SigLIP and the SmolLM layers), not only the action expert: True
-    #: unfreezes it, False freezes it, None keeps the base's (its recipe or its config).
-    train_backbone: bool | None = None
-    #: What state and action are normalised with (`policy.train.norm`): `base` keeps a
-    #: checkpoint base's stats, `demos` takes the datasets' (lerobot's default); None: `base`
-    #: for the starter or a finetuned PATH, `demos` from scratch, the Hub or a `pretrain` base.
-    norm_stats: NormStats | None = None
-    save_freq: int = 0  # [steps] between checkpoints; 0 = about 4 per run
-    log_freq: int = 1  # [steps] between log lines (each gives a loss point)
-    device: str = "cpu"
-    cache_dir: Path | None = None  # where the tiny SmolVLM dir is built
-    #: In-sim success while training: every `eval_freq` steps (0 = never) lerobot-train runs
-    #: `eval_episodes` seeded episodes of `eval_task` (a task spec, e.g. `pick_place(red)`)
-    #: in our env plugin, from seed `eval_seed` on (held out: the demos use low seeds).
-    eval_freq: int = 0
-    eval_episodes: int = 5
-    eval_task: str | None = None
-    eval_seed: int = 1000
-    num_processes: int | None = None  # `accelerate launch` with this many processes (GPUs)
-    extra_args: tuple[str, ...] = ()  # more lerobot-train arguments, last (e.g. `--env.*`)
-
-    def __post_init__(self) -> None:
-        if self.steps <= 0 or self.batch_size <= 0:
-            raise FinetuneError(
-                f"steps and batch size must be positive, got {self.steps}, {self.batch_size}"
-            )
-        if self.lr is not None and not (0.0 < self.lr < 1.0):  # also refuses NaN
-            raise FinetuneError(f"learning rate must be in (0, 1), got {self.lr}")
-        if self.save_freq < 0 or self.log_freq <= 0:
-            raise FinetuneError(f"bad save_freq {self.save_freq} / log_freq {self.log_freq}")
-        if self.eval_freq < 0 or self.eval_episodes < 1 or (self.num_processes or 1) < 1:
-            raise FinetuneError(
-                f"eval_freq must be >= 0 and eval_episodes, num_processes >= 1; got "
-                f"{self.eval_freq}, {self.eval_episodes}, {self.num_processes}"
-            )
-        if self.eval_freq and self.eval_task is None:
-            raise FinetuneError("an in-training evaluation needs a task, e.g. pick_place(red)")
-        if self.norm_stats is not None and self.norm_stats not in NORM_STATS:
-            raise FinetuneError(f"norm_stats must be one of {NORM_STATS}, got {self.norm_stats!r}")
-        if self.norm_stats == "base" and (self.policy in SCRATCH_BASES or is_hub_id(self.policy)):
-            raise FinetuneError(
-                f"base {self.policy!r} has no local stats to keep (from scratch, or on the Hub "
-                "for another robot); use norm_stats 'demos'"
-            )
-
-    @property
-    def resolved_lr(self) -> float | None:
-        """`lr`, or the shipped starter's few-shot recipe's (`FEW_SHOT.lr`: its config keeps
-        the 3e-4 it was trained at, which undoes more of it); None: the base's own (a recipe's
-        for a base from scratch, a checkpoint's config)."""
-        if self.lr is not None:
-            return self.lr
-        return FEW_SHOT.lr if self.policy == "starter" else None
-
-    @property
-    def resolved_norm_stats(self) -> NormStats:
-        """`norm_stats`, or the base's default: `base` for a checkpoint that learned actions
-        under its stats (the starter, a finetune's PATH); `demos` from scratch, from the Hub
-        (another robot's) and from a `pretrain` output (its action expert never trained)."""
-        if self.norm_stats is not None:
-            return self.norm_stats
-        fresh = self.policy in SCRATCH_BASES or is_hub_id(self.policy)
-        return "demos" if fresh or is_pretrain_base(self.policy) else "base"
-
-    @property
-    def checkpoint_every(self) -> int:
-        return self.save_freq or max(1, self.steps // 4)
 
 
 @dataclass(frozen=True)
@@ -158,29 +79,6 @@ class FinetuneProgress:
     @property
     def finished(self) -> bool:
         return self.state in ("done", "failed", "cancelled")
-
-
-def backbone_args(train_backbone: bool | None) -> list[str]:
-    """lerobot-train's freezing flags for `FinetuneRequest.train_backbone` (none for None:
-    the base's own)."""
-    if train_backbone is None:
-        return []
-    frozen = str(not train_backbone).lower()
-    return [f"--policy.freeze_vision_encoder={frozen}", f"--policy.train_expert_only={frozen}"]
-
-
-def eval_args(req: FinetuneRequest) -> list[str]:
-    """lerobot-train's periodic evaluation in our sim (`--env.type=so100_tabletop`)."""
-    if not req.eval_freq:
-        return []
-    return [
-        f"--env.type={ENV_TYPE}",
-        f"--env.task={req.eval_task}",
-        f"--env_eval_freq={req.eval_freq}",
-        f"--eval.n_episodes={req.eval_episodes}",
-        "--eval.batch_size=1",
-        f"--seed={req.eval_seed}",
-    ]
 
 
 @dataclass
