@@ -32,7 +32,8 @@ Every step is the CLI a user runs, in a subprocess, skipped when its output exis
   `small` from scratch at the defaults); `--noise-scale S` likewise passes one flow-matching
   noise scale to every eval (left out: each policy's card's, else 1).
 
-Prints a table and writes `results/<name>.json` and `<name>.png` (success against new demos).
+Prints a table and writes `results/<name>.json` and `<name>.png` (success against new demos;
+`--overlay LABEL=RESULTS_JSON` draws an earlier run's `finetune` arm beside it, dashed).
 
     .venv/bin/python benchmarks/learning_fewshot.py --task "pick_place(red)" --demos 10 \
         --arms starter replay scratch --replay benchmarks/out/starter/data/pp_{red,green,blue}
@@ -44,6 +45,7 @@ import argparse
 import json
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -113,8 +115,9 @@ def noise_flag(args: argparse.Namespace) -> list[str]:
     return [] if args.noise_scale is None else ["--noise-scale", f"{args.noise_scale:g}"]
 
 
-def plot(rows: list[dict], path: Path, title: str) -> None:
-    """Held-out success [%] against the number of new demos, one line per arm."""
+def plot(rows: list[dict], path: Path, title: str, overlays: Sequence[str] = ()) -> None:
+    """Held-out success [%] against the number of new demos, one line per arm; each overlay
+    `LABEL=RESULTS_JSON` adds that earlier run's `finetune` arm, dashed, as LABEL."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -134,6 +137,11 @@ def plot(rows: list[dict], path: Path, title: str) -> None:
             pts = sorted((r["demos"], 100 * r["success"]) for r in rows if r["arm"] == arm)
             if pts:
                 ax.plot(*zip(*pts, strict=True), marker="o", label=arm)
+        for overlay in overlays:
+            label, results = overlay.split("=", 1)
+            old = json.loads(Path(results).read_text())["rows"]
+            pts = sorted((r["demos"], 100 * r["success"]) for r in old if r["arm"] == "finetune")
+            ax.plot(*zip(*pts, strict=True), "--", marker="s", color="grey", label=label)
         ax.set_xlabel("new demos")
         ax.legend()
     ax.set_ylabel("held-out success [%]")
@@ -179,6 +187,13 @@ def main() -> None:
     )  # fmt: skip
     ap.add_argument("--work", type=Path, default=ROOT / "benchmarks" / "out" / "fewshot")
     ap.add_argument("--name", default="learning_fewshot", help="results/<name>.json and .png")
+    ap.add_argument(
+        "--overlay",
+        action="append",
+        default=[],
+        metavar="LABEL=RESULTS_JSON",
+        help="also plot an earlier run's finetune arm (dashed), as LABEL",
+    )
     args = ap.parse_args()
     if "replay" in args.arms and not args.replay:
         ap.error("the replay arm needs --replay DIR [DIR ...]")
@@ -210,7 +225,7 @@ def main() -> None:
     (RESULTS / f"{args.name}.json").write_text(json.dumps(out, indent=2))
     title = (f"{args.task}: {args.steps} steps a run, {args.held_out} held-out layouts "
              f"from seed {args.held_out_seed}")  # fmt: skip
-    plot(rows, RESULTS / f"{args.name}.png", title)
+    plot(rows, RESULTS / f"{args.name}.png", title, args.overlay)
     print(f"| arm | new demos | train min | {args.task} held-out success | cubes lifted |\n"
           "|---|---|---|---|---|")  # fmt: skip
     for r in rows:
