@@ -63,7 +63,9 @@ PRETRAINED: Final = Recipe(steps=6000, step_s=0.33)
 #: kept (`policy.train.norm`): about 9 minutes of one quiet core. On 10 demos of `zone(red)`,
 #: a place the starter was never shown, it took held-out success from 0 to 46% (lr 3e-4: 20%);
 #: on 10 new demos of `pick_place`, a task it does, it keeps 62% of layouts against its 80%
-#: (lr 3e-4: 48%) (benchmarks/README.md, "twentieth session").
+#: (lr 3e-4: 48%) (benchmarks/README.md, "twentieth session"). Measured against it: lr 3e-5
+#: (`pick_place` 66%, `zone(red)` 36%) and a 375-step run (`pick_place` 64%, `zone(red)` 34%;
+#: "twenty-first session").
 FEW_SHOT: Final = Recipe(steps=1500, lr=1e-4, step_s=0.33)
 RECIPES: Final = {"tiny": DEFAULT, "small": SMALL, "starter": FEW_SHOT}
 
