@@ -2,7 +2,7 @@
 batch size, lr, what is normalised with) and its defaults resolved against the base (the
 few-shot recipe's lr for the starter, the stats a checkpoint base keeps), plus the lerobot-train
 flags that follow from it alone (`backbone_args`, `eval_args`). `policy.train.job` runs it.
-Steps are optimizer steps; the lr is the peak learning rate (per optimizer step).
+Steps are optimizer steps; the lr is the peak of lerobot's warm-up and cosine schedule.
 """
 
 from __future__ import annotations
