@@ -65,7 +65,9 @@ PRETRAINED: Final = Recipe(steps=6000, step_s=0.33)
 #: on 10 new demos of `pick_place`, a task it does, it keeps 62% of layouts against its 80%
 #: (lr 3e-4: 48%) (benchmarks/README.md, "twentieth session"). Measured against it: lr 3e-5
 #: (`pick_place` 66%, `zone(red)` 36%) and a 375-step run (`pick_place` 64%, `zone(red)` 34%;
-#: "twenty-first session").
+#: "twenty-first session"); 30-step chunks (the same within the noise over four demo sets),
+#: lerobot's image augmentation (`zone(red)` 32%) and 40 replayed expert demos (`pick_place`
+#: 62%, `zone(red)` 60%; "twenty-second session", `benchmarks/fewshot_levers.py`).
 FEW_SHOT: Final = Recipe(steps=1500, lr=1e-4, step_s=0.33)
 RECIPES: Final = {"tiny": DEFAULT, "small": SMALL, "starter": FEW_SHOT}
 
