@@ -43,6 +43,8 @@ class FinetuneRequest:
     #: In-sim success while training: every `eval_freq` steps (0 = never) lerobot-train runs
     #: `eval_episodes` seeded episodes of `eval_task` (a task spec, e.g. `pick_place(red)`)
     #: in our env plugin, from seed `eval_seed` on (held out: the demos use low seeds).
+    #: lerobot-train has one `--seed` for both, so `eval_seed` also seeds the training when
+    #: `eval_freq` is set; its default is lerobot's own 1000, so the training is the same.
     eval_freq: int = 0
     eval_episodes: int = 5
     eval_task: str | None = None
