@@ -38,6 +38,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # benchmarks.checkpoint_curve, policy
 
 from benchmarks.checkpoint_curve import RESULTS, SETS, on_free_cores  # noqa: E402
+from policy.smolvla.checkpoint import resolve_checkpoint  # noqa: E402
 
 
 def train(label: str, args_text: str, demos: list[Path], work: Path, core: int) -> float:
@@ -68,15 +69,6 @@ def train(label: str, args_text: str, demos: list[Path], work: Path, core: int) 
             raise RuntimeError(f"lever {label} failed: {p.error}\n" + "\n".join(p.log_tail))
         timing.write_text(json.dumps({"train_s": time.monotonic() - t0, "args": list(extra)}))
     return float(json.loads(timing.read_text())["train_s"])
-
-
-def checkpoint(run: Path) -> Path:
-    """The `pretrained_model` dir of a run dir (its last checkpoint), or `run` if it is one."""
-    return (
-        run
-        if (run / "config.json").is_file()
-        else run / "checkpoints" / "last" / "pretrained_model"
-    )
 
 
 def executing(source: Path, steps: int, out: Path) -> Path:
@@ -115,7 +107,7 @@ def main() -> None:
     for spec in args.exec:
         label, rest = spec.split("=", 1)
         lever, steps = rest.rsplit(":", 1)
-        source = checkpoint(Path(policies[lever]))
+        source = resolve_checkpoint(policies[lever])
         policies[label] = str(executing(source, int(steps), args.work / label))
     cmd = [sys.executable, str(ROOT / "benchmarks" / "policy_table.py"), "--baseline",
            args.baseline, "--sets", *args.sets, "--cores", *map(str, args.cores), "--work",
