@@ -16,6 +16,7 @@ COMMANDS = (
     "app.cli.evaluate",
     "app.cli.demos",
     "app.cli.finetune",
+    "app.cli.blend",
     "app.cli.diagnose",
     "app.cli.pretrain",
 )
