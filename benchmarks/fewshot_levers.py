@@ -11,6 +11,9 @@ on held-out sets and paired by layout against a baseline.
 - `--exec LABEL=LEVER:STEPS` scores the checkpoint of LEVER (a `--lever` or `--policy` label)
   executing only the first STEPS actions of each chunk (its config's `n_action_steps`; the
   policy still predicts its whole chunk): what a shorter chunk changes at inference alone.
+- `--blend LABEL=SOURCE:ALPHA` scores SOURCE (a `--lever` or `--policy` label) blended with the
+  starter it was finetuned from, `(1 - ALPHA) * starter + ALPHA * SOURCE` in every weight
+  (`smolvla-playground blend`, `policy.smolvla.blend`; WiSE-FT): no training.
 - `--policy LABEL=POLICY` adds a policy trained elsewhere (e.g. an earlier run of the default).
 
 Then `policy_table.py` scores them all (`eval --inference stock` at the starter's card settings,
@@ -19,7 +22,8 @@ and wall time to its `results/<name>.json`.
 
     .venv/bin/python benchmarks/fewshot_levers.py --demos DEMOS --sets zone --cores 0 1 \\
         --lever default= --lever chunk30="--policy.chunk_size=30 --policy.n_action_steps=30" \\
-        --exec exec30=default:30 --baseline default --work /tmp/levers --name fewshot_levers
+        --exec exec30=default:30 --blend wise50=default:0.5 --baseline default \\
+        --work /tmp/levers --name fewshot_levers
 """
 
 from __future__ import annotations
@@ -38,7 +42,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # benchmarks.checkpoint_curve, policy
 
 from benchmarks.checkpoint_curve import RESULTS, SETS, on_free_cores  # noqa: E402
+from policy.smolvla.blend import blend_checkpoints  # noqa: E402
 from policy.smolvla.checkpoint import resolve_checkpoint  # noqa: E402
+from policy.smolvla.starter import starter_checkpoint  # noqa: E402
 
 
 def train(label: str, args_text: str, demos: list[Path], work: Path, core: int) -> float:
@@ -89,6 +95,7 @@ def main() -> None:
     ap.add_argument("--demos", type=Path, nargs="+", required=True, help="the new demos")
     ap.add_argument("--lever", action="append", default=[], metavar='LABEL="ARGS"')
     ap.add_argument("--exec", action="append", default=[], metavar="LABEL=LEVER:STEPS")
+    ap.add_argument("--blend", action="append", default=[], metavar="LABEL=SOURCE:ALPHA")
     ap.add_argument("--policy", action="append", default=[], metavar="LABEL=POLICY")
     ap.add_argument("--baseline", required=True, help="the LABEL others are paired against")
     ap.add_argument("--sets", nargs="+", choices=list(SETS), default=["zone"])
@@ -109,6 +116,15 @@ def main() -> None:
         lever, steps = rest.rsplit(":", 1)
         source = resolve_checkpoint(policies[lever])
         policies[label] = str(executing(source, int(steps), args.work / label))
+    for spec in args.blend:
+        label, rest = spec.split("=", 1)
+        source, alpha = rest.rsplit(":", 1)
+        out = args.work / label
+        if out.exists():
+            shutil.rmtree(out)
+        policies[label] = str(
+            blend_checkpoints(starter_checkpoint(), policies[source], float(alpha), out)
+        )
     cmd = [sys.executable, str(ROOT / "benchmarks" / "policy_table.py"), "--baseline",
            args.baseline, "--sets", *args.sets, "--cores", *map(str, args.cores), "--work",
            str(args.work / "table"), "--name", args.name,
@@ -120,6 +136,7 @@ def main() -> None:
     out["levers"] = {label: {"args": shlex.split(text), "train_s": wall[label]}
                      for label, text in levers.items()}  # fmt: skip
     out["exec"] = args.exec
+    out["blend"] = args.blend
     results.write_text(json.dumps(out, indent=1))
     for label, s in wall.items():
         print(f"{label}: trained in {s / 60:.1f} min ({levers[label] or 'the default'})")
