@@ -67,6 +67,17 @@ def test_the_scripted_expert_is_refused_with_a_reason(panel) -> None:
     assert "choose a learned policy" in messages[-1][1]
 
 
+def test_a_steps_ahead_out_of_range_is_refused_with_a_reason(panel) -> None:
+    p, messages = panel
+    write_dataset(p.data_dir, "demos", episodes=2, ticks=12)
+    p.refresh()
+    p.policy.value = "tiny (random SmolVLA)"
+    p.diagnose.horizon.value = 1000  # set by the server: the inbound filter never saw it
+    assert p.diagnose.start() is False
+    assert "must be within" in p.diagnose.result.content
+    assert messages[-1][0] == "warning"
+
+
 @pytest.mark.slow
 def test_a_tiny_smolvla_from_the_policy_list_is_checked_and_plotted(panel) -> None:
     """The real path: the Policy list's `tiny` SmolVLA (built offline), lerobot's stock path,

@@ -27,7 +27,7 @@ import numpy as np
 import viser
 import viser.uplot
 
-from app.classroom.checks import finite_in
+from app.classroom.checks import Refused, finite_in
 from app.classroom.gate import Gate
 from app.classroom.roles import Right
 from app.errors import CliError
@@ -132,7 +132,7 @@ class DiagnoseView:
                 finite_in(self.gate.read(self.horizon), 0, DIAGNOSE_HORIZON_MAX, integer=True)
             )
             policy_label, spec = self._policy()
-        except ValueError as e:
+        except (ValueError, Refused) as e:
             return self._refuse(str(e))
         if not self._busy.acquire(blocking=False):
             return self._refuse("An open-loop check is running; wait for it to finish.")
