@@ -40,6 +40,7 @@ EXPORTS_PER_MINUTE: Final = 3  # "Export HTML replay"
 EVALS_PER_MINUTE: Final = 3  # "Quick evaluation"
 FINETUNES_PER_MINUTE: Final = 2  # "Start finetune"
 DIAGNOSES_PER_MINUTE: Final = 3  # "Open-loop check"
+BLENDS_PER_MINUTE: Final = 3  # "Blend with the starter"
 REFRESHES_PER_MINUTE: Final = 20  # the "Refresh list(s)" buttons
 RATE_LIMITS: Final[dict[str, int]] = {
     "instruction": INSTRUCTIONS_PER_MINUTE,
@@ -48,6 +49,7 @@ RATE_LIMITS: Final[dict[str, int]] = {
     "quick_eval": EVALS_PER_MINUTE,
     "finetune": FINETUNES_PER_MINUTE,
     "diagnose": DIAGNOSES_PER_MINUTE,
+    "blend": BLENDS_PER_MINUTE,
     "refresh": REFRESHES_PER_MINUTE,
 }
 
@@ -57,6 +59,7 @@ DIAGNOSE_FRAMES: Final = 120  # recorded frames the open-loop check feeds a poli
 
 __all__ = [
     "BATCH_SIZE_MAX",
+    "BLENDS_PER_MINUTE",
     "DATASET_NAME_MAX_CHARS",
     "DIAGNOSES_PER_MINUTE",
     "DIAGNOSE_FRAMES",

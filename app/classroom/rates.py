@@ -2,7 +2,7 @@
 
 Pure logic, no viser: clients are integer ids, actions are the names of
 `app.limits.RATE_LIMITS` (instruction, save, export, quick_eval, finetune, diagnose,
-refresh). A browser's counters go when it disconnects (`forget`). Thread-safe; times from
+blend, refresh). A browser's counters go when it disconnects (`forget`). Thread-safe; times from
 `clock` [s].
 """
 
@@ -22,6 +22,7 @@ PLURALS = {
     "quick_eval": "quick evaluations",
     "finetune": "finetune starts",
     "diagnose": "open-loop checks",
+    "blend": "blends",
     "refresh": "refreshes",
 }
 

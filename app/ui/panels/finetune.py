@@ -1,6 +1,7 @@
 """The finetune panel: pick datasets and a base, train in the background, watch progress,
-then hot-swap the new checkpoint into the running app, see a quick success rate, and check it
-open loop on recorded frames (`app.ui.panels.diagnose`).
+then hot-swap the new checkpoint into the running app, see a quick success rate, blend it with
+the starter (`app.ui.panels.blend`) and check it open loop on recorded frames
+(`app.ui.panels.diagnose`).
 
 Self-contained: `FinetunePanel(server, runtime, data_dir, notify, gate, inference)`.
 Training is a `policy.train.job.FinetuneJob` (a `lerobot-train` subprocess), polled at 2 Hz on
@@ -40,6 +41,7 @@ from app.runtime.catalog import (
 )
 from app.runtime.policies import load_policy
 from app.runtime.policy_runtime import PolicyRuntime
+from app.ui.panels.blend import BlendView
 from app.ui.panels.diagnose import DiagnoseView
 from app.ui.text import md_escape
 from policy.net import hub_offline
@@ -144,6 +146,11 @@ class FinetunePanel:
             )
             self.eval_button = gui.add_button("Quick evaluation")
             self.eval_result = gui.add_markdown("")
+            with gui.add_folder("Blend with the starter", expand_by_default=False):
+                self.blend = BlendView(
+                    self.server, self.gate, self._notify, self.data_dir, self._chosen,
+                    lambda run: self.refresh(select=self._run_label(run)),
+                )  # fmt: skip
             with gui.add_folder("Open-loop check", expand_by_default=False):
                 self.diagnose = DiagnoseView(
                     self.server, self.gate, self._notify, self.runtime.model, self._chosen
@@ -368,6 +375,10 @@ class FinetunePanel:
         if spec is None:
             raise ValueError(f"unknown policy {label!r}; choose one of {list(self._policies)}")
         return spec
+
+    def _run_label(self, run: Path) -> str:
+        """The Policy list's label of run dir `run` (`app.runtime.catalog.policy_choices`)."""
+        return f"checkpoint: {run.relative_to(self.data_dir)}"
 
     def _chosen(self) -> tuple[str, str]:
         """The Policy list's choice: (label, `load_policy` spec)."""
