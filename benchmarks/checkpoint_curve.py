@@ -53,6 +53,7 @@ SETS: dict[str, list[tuple[str, int, int]]] = {
     "stack": [("stack(red,blue)", 5000, 50)],
     "zone": [("zone(red)", 5000, 50)],  # the few-shot table's (learning_fewshot.py)
     "zone_fresh": [("zone(red)", 8000, 50)],
+    "zone_blue": [("zone(blue)", 5000, 50)],
 }  # fmt: skip
 
 

@@ -10,7 +10,8 @@ one at a time on each of `--cores`, pinned to it with one torch thread.
 
 Sets (`--sets`): `h50` pick_place 6000-6049 (red 6000-6016, green 6017-6033, blue 6034-6049),
 `hb` 5000-5009 of each colour, `hc` fresh 7000-7049 (split as h50), `stack` stack(red,blue)
-5000-5049, `zone` and `zone_fresh` zone(red) 5000-5049 and 8000-8049. Prints a table; writes
+5000-5049, `zone` and `zone_fresh` zone(red) 5000-5049 and 8000-8049, `zone_blue` zone(blue)
+5000-5049. Prints a table; writes
 `results/<name>.json`.
 
     .venv/bin/python benchmarks/policy_table.py --policy first=/tmp/first_starter \\
