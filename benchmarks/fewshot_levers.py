@@ -6,13 +6,16 @@ on held-out sets and paired by layout against a baseline.
   `policy.train.job.FinetuneJob` (the code path of `finetune` and the Finetune panel) with ARGS,
   lerobot-train arguments, added last (e.g. `--policy.chunk_size=30 --policy.n_action_steps=30`,
   `--dataset.image_transforms.enable=true`; `LABEL=` is the default itself), into WORK/LABEL,
-  timed (WORK/LABEL_train_s.json, wall [s]); skipped when that file exists. Runs train one at a
+  timed (WORK/LABEL_train_s.json, wall [s]); skipped when that file exists. A run is the
+  default's, its blend with the starter included (WORK/LABEL/blended, the few-shot recipe's
+  share; the runs of results before the twenty-third session had none): score the finetune
+  alone with `--policy L=WORK/LABEL/checkpoints/last/pretrained_model`. Runs train one at a
   time on each of `--cores`, pinned to it (lerobot-train inherits the core).
 - `--exec LABEL=LEVER:STEPS` scores the checkpoint of LEVER (a `--lever` or `--policy` label)
   executing only the first STEPS actions of each chunk (its config's `n_action_steps`; the
   policy still predicts its whole chunk): what a shorter chunk changes at inference alone.
-- `--blend LABEL=SOURCE:ALPHA` scores SOURCE (a `--lever` or `--policy` label) blended with the
-  starter it was finetuned from, `(1 - ALPHA) * starter + ALPHA * SOURCE` in every weight
+- `--blend LABEL=SOURCE:SHARE` scores SOURCE (a `--lever` or `--policy` label) blended with the
+  starter it was finetuned from, `(1 - SHARE) * starter + SHARE * SOURCE` in every weight
   (`smolvla-playground blend`, `policy.smolvla.blend`; WiSE-FT): no training.
 - `--policy LABEL=POLICY` adds a policy trained elsewhere (e.g. an earlier run of the default).
 
@@ -95,7 +98,7 @@ def main() -> None:
     ap.add_argument("--demos", type=Path, nargs="+", required=True, help="the new demos")
     ap.add_argument("--lever", action="append", default=[], metavar='LABEL="ARGS"')
     ap.add_argument("--exec", action="append", default=[], metavar="LABEL=LEVER:STEPS")
-    ap.add_argument("--blend", action="append", default=[], metavar="LABEL=SOURCE:ALPHA")
+    ap.add_argument("--blend", action="append", default=[], metavar="LABEL=SOURCE:SHARE")
     ap.add_argument("--policy", action="append", default=[], metavar="LABEL=POLICY")
     ap.add_argument("--baseline", required=True, help="the LABEL others are paired against")
     ap.add_argument("--sets", nargs="+", choices=list(SETS), default=["zone"])
@@ -118,12 +121,12 @@ def main() -> None:
         policies[label] = str(executing(source, int(steps), args.work / label))
     for spec in args.blend:
         label, rest = spec.split("=", 1)
-        source, alpha = rest.rsplit(":", 1)
+        source, share = rest.rsplit(":", 1)
         out = args.work / label
         if out.exists():
             shutil.rmtree(out)
         policies[label] = str(
-            blend_checkpoints(starter_checkpoint(), policies[source], float(alpha), out)
+            blend_checkpoints(starter_checkpoint(), policies[source], float(share), out)
         )
     cmd = [sys.executable, str(ROOT / "benchmarks" / "policy_table.py"), "--baseline",
            args.baseline, "--sets", *args.sets, "--cores", *map(str, args.cores), "--work",

@@ -47,9 +47,9 @@ def test_the_blend_is_the_weighted_mean_and_its_ends_are_the_two(
 ) -> None:
     base, tuned = pair
     a, b = load_file(str(base / WEIGHTS)), load_file(str(tuned / WEIGHTS))
-    for alpha, want in ((0.0, a), (1.0, b)):
+    for share, want in ((0.0, a), (1.0, b)):
         got = load_file(
-            str(blend_checkpoints(base, tuned, alpha, tmp_path / f"a{alpha}") / WEIGHTS)
+            str(blend_checkpoints(base, tuned, share, tmp_path / f"a{share}") / WEIGHTS)
         )
         assert all(torch.equal(got[k], want[k]) for k in a)
     mid = load_file(str(blend_checkpoints(base, tuned, 0.25, tmp_path / "mid") / WEIGHTS))
@@ -66,7 +66,7 @@ def test_the_blend_loads_keeps_the_card_settings_and_predicts_a_chunk(
     base, tuned = pair
     out = blend_checkpoints(base, tuned, 0.5, tmp_path / "blend")
     card = json.loads((out / "card.json").read_text())
-    assert card["blend"] == {"base": str(base), "tuned": str(tuned), "alpha": 0.5}
+    assert card["blend"] == {"base": str(base), "tuned": str(tuned), "share": 0.5}
     assert card["async"] == json.loads((base / "card.json").read_text())["async"]
     assert "held_out" not in card  # the starter's scores are not the blend's
     env = TabletopEnv()
@@ -111,19 +111,43 @@ def test_the_cli_blends_with_the_starter_and_refuses_bad_input(
 ) -> None:
     _, tuned = pair
     out = tmp_path / "blend"
-    assert main(["blend", "--policy", str(tuned), "--out", str(out), "--alpha", "0.5"]) == 0
+    assert main(["blend", "--policy", str(tuned), "--out", str(out), "--share", "0.5"]) == 0
     assert f"wrote {out}" in capsys.readouterr().out
     assert (out / WEIGHTS).is_file()
     before = (out / WEIGHTS).read_bytes()
     assert main(["blend", "--policy", str(tuned), "--out", str(out)]) == 2  # exists: kept
     assert "already exists" in capsys.readouterr().err
     assert (out / WEIGHTS).read_bytes() == before
-    for alpha in ("nan", "1.5", "-0.1"):
+    for share in ("nan", "1.5", "-0.1"):
         assert (
-            main(["blend", "--policy", str(tuned), "--out", str(tmp_path / "x"), "--alpha", alpha])
+            main(["blend", "--policy", str(tuned), "--out", str(tmp_path / "x"), "--share", share])
             == 2
         )
-        assert "alpha must be in [0, 1]" in capsys.readouterr().err
+        assert "share must be in [0, 1]" in capsys.readouterr().err
     assert main(["blend", "--policy", str(tmp_path / "missing"), "--out", str(tmp_path / "y")]) == 2
     assert "does not exist" in capsys.readouterr().err
     assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
+
+
+def test_a_run_resolves_to_its_blend_and_a_blend_is_re_blended_from_its_finetune(
+    pair: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """A run the few-shot recipe blended (`OUT/blended`) is that blend wherever a run dir is
+    named (eval, serve, the Policy list); blending it again takes the share of its finetune,
+    not of the blend."""
+    from policy.smolvla.checkpoint import BLENDED, resolve_checkpoint
+
+    base, tuned = pair
+    run = tmp_path / "run"
+    last = run / "checkpoints" / "last" / "pretrained_model"
+    shutil.copytree(tuned, last)
+    assert resolve_checkpoint(run) == last
+    blend_checkpoints(base, run, 0.75, run / BLENDED)
+    assert resolve_checkpoint(run) == run / BLENDED
+    assert resolve_checkpoint(last) == last  # lerobot's own checkpoint stays reachable
+    again = load_file(str(blend_checkpoints(base, run, 0.5, tmp_path / "again") / WEIGHTS))
+    once = load_file(str(blend_checkpoints(base, last, 0.5, tmp_path / "once") / WEIGHTS))
+    assert all(torch.equal(again[k], once[k]) for k in once)
+    shutil.rmtree(last)
+    with pytest.raises(CheckpointError, match="which is gone"):
+        blend_checkpoints(base, run, 0.5, tmp_path / "orphan")

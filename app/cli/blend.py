@@ -1,10 +1,12 @@
 """`smolvla-playground blend`: a finetune's weights blended with its base's (WiSE-FT).
 
-Every weight of the new checkpoint is `(1 - alpha) * base + alpha * finetune`, in seconds and
-without training (`policy.smolvla.blend`). Measured on held-out layouts (benchmarks/README.md,
-"Learning, twenty-third session"): after a few-shot finetune on a task the starter already does,
-alpha 0.5 gives back most of what the finetune cost it; on a task it never did, the finetune
-alone is better. Score the result with `eval --policy OUT` before using it.
+Every weight of the new checkpoint is `(1 - share) * base + share * finetune`, in seconds and
+without training (`policy.smolvla.blend`). `finetune` from the starter already writes one at the
+few-shot recipe's share (`OUT/blended`); this writes others, from the run's finetune. Measured on
+held-out layouts (benchmarks/README.md, "Learning, twenty-third session"): at 0.75 a few-shot
+finetune gives back what it cost a task the starter already does and keeps what it taught; at
+0.5 it keeps more of the starter's other tasks and less of the new one. Score the result with
+`eval --policy OUT` before using it.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import argparse
 from pathlib import Path
 
 from app.errors import CliError
+from policy.train.recipe import FEW_SHOT
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -30,26 +33,27 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="what it was finetuned from: starter | checkpoint PATH (default starter)",
     )
     p.add_argument(
-        "--alpha",
+        "--share",
         type=float,
-        default=0.5,
-        help="the finetune's share, 0 (the base) to 1 (the finetune) (default 0.5)",
+        default=FEW_SHOT.blend,
+        help="the finetune's share, 0 (the base) to 1 (the finetune) (default "
+        f"{FEW_SHOT.blend:g}, the few-shot recipe's)",
     )
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="the new checkpoint")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from policy.smolvla.blend import blend_checkpoints, check_alpha
+    from policy.smolvla.blend import blend_checkpoints, check_share
     from policy.smolvla.checkpoint import CheckpointError, CheckpointMismatch
     from policy.smolvla.starter import starter_checkpoint
 
     try:
-        check_alpha(args.alpha)  # before the starter copy is built
+        check_share(args.share)  # before the starter copy is built
         base = starter_checkpoint() if args.base == "starter" else args.base
-        out = blend_checkpoints(base, args.policy, args.alpha, args.out)
+        out = blend_checkpoints(base, args.policy, args.share, args.out)
     except (CheckpointError, CheckpointMismatch, ValueError) as e:
         raise CliError(str(e)) from None
-    print(f"wrote {out} ({args.alpha:g} of the finetune, {1 - args.alpha:g} of {args.base})")
+    print(f"wrote {out} ({args.share:g} of the finetune, {1 - args.share:g} of {args.base})")
     print(f"score it: smolvla-playground eval --policy {out} --task TASK --episodes 50")
     return 0

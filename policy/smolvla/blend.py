@@ -1,12 +1,16 @@
 """Weight-space blending of a finetune with its base (WiSE-FT, Wortsman et al. 2022):
-`blend_checkpoints(base, tuned, alpha, out)` writes a `pretrained_model` dir whose every weight
-is `(1 - alpha) * base + alpha * tuned` (alpha is a fraction: 0 = the base, 1 = the finetune).
+`blend_checkpoints(base, tuned, share, out)` writes a `pretrained_model` dir whose every weight
+is `(1 - share) * base + share * tuned` (a fraction: 0 = the base, 1 = the finetune).
 
 It is the measured answer to "finetuning on a task the starter already does costs it layouts"
-(benchmarks/README.md, "Learning, twenty-third session"): at alpha 0.5 the few-shot default's
-`pick_place` finetune scored 37/50 held-out layouts (the finetune 31, the starter 40) and its
-`stack` finetune 26/50 (18, 28), with no training; on a place the starter was never shown it
-undoes most of the gain (`zone(red)` 12/50 and 7/50 against the finetunes' 23 and 35).
+(benchmarks/README.md, "Learning, twenty-third session"), and part of the few-shot recipe
+(`policy.train.recipe.FEW_SHOT.blend`): at share 0.75 the `pick_place` finetune of 10 new demos
+scored 40/50 held-out layouts (the finetune alone 31, the starter 40) and the `stack` one 25/50
+(18, 28), with no training, while on a place the starter was never shown it kept the gain
+(`zone(red)` 23/50 and 33/50 against the finetunes' 23 and 35; share 0.5: 12 and 7).
+
+A run that already is a blend (the few-shot recipe writes one, `OUT/blended`) is re-blended
+from its finetune: the share is always of the finetune's weights.
 
 A blend is only meaningful between two checkpoints of one architecture that read state and
 unnormalise actions with the same statistics (a finetune from the starter keeps the starter's:
@@ -38,11 +42,11 @@ from policy.train.norm import processor_stats
 WEIGHTS: Final = "model.safetensors"
 
 
-def check_alpha(alpha: float) -> float:
-    """`alpha` when it is a finite fraction in [0, 1], else `ValueError` saying so."""
-    if not (isinstance(alpha, int | float) and math.isfinite(alpha) and 0.0 <= alpha <= 1.0):
-        raise ValueError(f"alpha must be in [0, 1] (0 = the base, 1 = the finetune), got {alpha}")
-    return float(alpha)
+def check_share(share: float) -> float:
+    """`share` when it is a finite fraction in [0, 1], else `ValueError` saying so."""
+    if not (isinstance(share, int | float) and math.isfinite(share) and 0.0 <= share <= 1.0):
+        raise ValueError(f"share must be in [0, 1] (0 = the base, 1 = the finetune), got {share}")
+    return float(share)
 
 
 def _card(ckpt: Path) -> dict[str, Any]:
@@ -55,6 +59,18 @@ def _card(ckpt: Path) -> dict[str, Any]:
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise CheckpointError(f"{f} is not valid JSON: {e}") from e
     return card if isinstance(card, dict) else {}
+
+
+def finetune_of(ckpt: Path) -> Path:
+    """The finetune a blend was made of (its card's `blend.tuned`), `ckpt` itself for anything
+    else: blending a blend again re-blends its finetune, so a share is always the finetune's."""
+    source = _card(ckpt).get("blend", {})
+    tuned = source.get("tuned") if isinstance(source, dict) else None
+    if tuned is None:
+        return ckpt
+    if not Path(tuned).is_dir():
+        raise CheckpointError(f"{ckpt} is a blend of {tuned}, which is gone")
+    return resolve_checkpoint(tuned)
 
 
 def _same_stats(base: Path, tuned: Path) -> None:
@@ -74,12 +90,12 @@ def _same_stats(base: Path, tuned: Path) -> None:
                 )
 
 
-def blend_checkpoints(base: str | Path, tuned: str | Path, alpha: float, out: str | Path) -> Path:
-    """Write the blend of `base` and `tuned` (checkpoint or run dirs) at `alpha` into the new
+def blend_checkpoints(base: str | Path, tuned: str | Path, share: float, out: str | Path) -> Path:
+    """Write the blend of `base` and `tuned` (checkpoint or run dirs) at `share` into the new
     dir `out` and return it; `CheckpointError` / `CheckpointMismatch` / `ValueError` say what
     is wrong, before anything is written."""
-    alpha = check_alpha(alpha)
-    base_dir, tuned_dir = resolve_checkpoint(base), resolve_checkpoint(tuned)
+    share = check_share(share)
+    base_dir, tuned_dir = resolve_checkpoint(base), finetune_of(resolve_checkpoint(tuned))
     out = Path(out)
     if out.exists():
         raise CheckpointError(f"{out} already exists; name a new directory")
@@ -102,17 +118,17 @@ def blend_checkpoints(base: str | Path, tuned: str | Path, alpha: float, out: st
         if isinstance(e, CheckpointMismatch):
             raise
         raise CheckpointError(f"cannot read the processors' stats: {type(e).__name__}: {e}") from e
-    mixed = {k: ((1.0 - alpha) * a[k] + alpha * b[k]).to(a[k].dtype).contiguous() for k in a}
+    mixed = {k: ((1.0 - share) * a[k] + share * b[k]).to(a[k].dtype).contiguous() for k in a}
     card = _card(tuned_dir)  # a broken card is refused before anything is written
     tmp = out.with_name(out.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     shutil.copytree(tuned_dir, tmp)
     save_file(mixed, str(tmp / WEIGHTS))
-    what = f"{alpha:g} of {tuned_dir} blended with {1 - alpha:g} of {base_dir}"
+    what = f"{share:g} of {tuned_dir} blended with {1 - share:g} of {base_dir}"
     card = {
         **card,
         "what": what,
-        "blend": {"base": str(base_dir), "tuned": str(tuned_dir), "alpha": alpha},
+        "blend": {"base": str(base_dir), "tuned": str(tuned_dir), "share": share},
     }
     card.pop("held_out", None)  # the finetune's or the base's scores are not the blend's
     (tmp / CARD).write_text(json.dumps(card, indent=2) + "\n")
@@ -120,4 +136,4 @@ def blend_checkpoints(base: str | Path, tuned: str | Path, alpha: float, out: st
     return out
 
 
-__all__ = ["WEIGHTS", "blend_checkpoints", "check_alpha"]
+__all__ = ["WEIGHTS", "blend_checkpoints", "check_share", "finetune_of"]
