@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from policy.train.data import complete_checkpoints
 from policy.train.job import (
@@ -238,21 +239,33 @@ def test_finetune_five_steps_and_the_checkpoint_loads(
 
 
 @pytest.mark.slow
-def test_a_finetune_passes_on_the_async_settings_its_base_names(
+def test_a_finetune_passes_on_the_async_settings_its_base_names_and_blends_with_it(
     dataset: Path, cache: Path, tmp_path: Path
 ) -> None:
     """A base whose card names g, the aggregate and the noise scale (as the starter's does):
     the checkpoints trained from it name them too, so `eval` and a hot swap run them as the
-    base ran."""
+    base ran. Asked for a blend (the few-shot recipe's from the starter), the run's policy is
+    the weighted mean of the base and the last checkpoint, in `OUT/blended`, which `OUT`
+    resolves to, with the same card settings."""
+    from safetensors.torch import load_file
+
     from policy.runtime.controller import AsyncConfig
-    from policy.smolvla.checkpoint import read_async_settings, read_noise_scale, write_async_card
+    from policy.smolvla.checkpoint import (
+        BLENDED,
+        read_async_settings,
+        read_noise_scale,
+        resolve_checkpoint,
+        write_async_card,
+    )
     from policy.smolvla.offline import build_random_pretrained
 
     base = build_random_pretrained(tmp_path / "base", "tiny", cache_dir=cache)
     settings = AsyncConfig(threshold=0.9, aggregate="latest_only")
     write_async_card(base, settings, "a base with a card", noise_scale=0.0)
     out = tmp_path / "run"
-    request = _request((dataset,), out, cache, policy=str(base), steps=2, batch_size=1)
+    request = _request(
+        (dataset,), out, cache, policy=str(base), steps=2, batch_size=1, blend=0.75, lr=1e-2
+    )
     job = FinetuneJob(request, lock_path=tmp_path / "lock")
     job.start()
     p = job.wait(600)
@@ -260,8 +273,18 @@ def test_a_finetune_passes_on_the_async_settings_its_base_names(
     saved = sorted(out.glob("checkpoints/[0-9]*/pretrained_model"))
     assert saved and all(read_async_settings(c) == settings for c in saved)
     assert all(read_noise_scale(c) == 0.0 for c in saved)
+    last = out / "checkpoints" / "last" / "pretrained_model"
+    assert json.loads((last / "card.json").read_text())["what"] == f"finetuned from {base}"
+
+    assert p.checkpoint == out / BLENDED == resolve_checkpoint(out)
+    assert read_async_settings(p.checkpoint) == settings and read_noise_scale(p.checkpoint) == 0
     card = json.loads((p.checkpoint / "card.json").read_text())
-    assert card["what"] == f"finetuned from {base}"
+    assert card["blend"]["share"] == 0.75 and card["blend"]["base"] == str(base)
+    a, b, mix = (load_file(str(d / "model.safetensors")) for d in (base, last, p.checkpoint))
+    moved = [k for k in a if not torch.equal(a[k], b[k])]
+    assert moved, "the finetune trained nothing"
+    for k in moved:
+        torch.testing.assert_close(mix[k], 0.25 * a[k] + 0.75 * b[k])
 
 
 def test_a_merged_dataset_is_refused_for_a_second_merge_with_why(tmp_path: Path) -> None:

@@ -15,6 +15,7 @@ from app.ui.panels.finetune import FinetunePanel
 from policy.data.writer import DatasetWriter
 from policy.expert.scripted import ScriptedExpert
 from policy.runtime.controller import AsyncConfig
+from policy.smolvla.checkpoint import BLENDED
 from scenes.env import TabletopEnv
 from tests.test_train_offline import synthetic_images
 
@@ -113,6 +114,8 @@ def test_finetune_from_the_panel_then_use_and_evaluate(panel_env, monkeypatch) -
     _wait(lambda: panel.job.progress().finished, messages)
     p = panel.job.progress()
     assert p.state == "done", (p.error, messages)
+    assert p.checkpoint == panel.job.request.out_dir / BLENDED  # the recipe's blend, the policy
+    _wait(lambda: any("blended with the starter" in text for _, text in messages), messages)
     _wait(lambda: any(o.startswith("checkpoint: runs/") for o in panel.policy.options), messages)
     new = next(label for label in panel.policy.options if label.startswith("checkpoint: runs/"))
     assert panel.policy.value == new

@@ -68,3 +68,28 @@ def test_the_starter_finetunes_at_its_few_shot_lr_unless_told() -> None:
     assert FEW_SHOT.lr == 1e-4 and lr("starter") == FEW_SHOT.lr
     assert lr("starter", lr=3e-4) == 3e-4
     assert lr("tiny") is None and lr("/some/run") is None
+
+
+def test_the_blend_with_the_base_defaults_to_the_recipe_and_bad_shares_are_refused(
+    tmp_path: Path,
+) -> None:
+    """From the starter the run's policy is the few-shot recipe's blend with it; any other base
+    gets none unless asked; a share that is not in [0, 1], or a blend with a base that has no
+    local weights, is refused before anything runs."""
+    from policy.train.recipe import FEW_SHOT
+
+    def request(policy: str, **kw) -> FinetuneRequest:
+        return FinetuneRequest((tmp_path / "d",), policy, 5, 2, tmp_path / "run", **kw)
+
+    assert 0 < FEW_SHOT.blend < 1
+    assert request("starter").resolved_blend == FEW_SHOT.blend
+    assert request("starter", blend=1.0).resolved_blend == 1.0
+    assert request(str(tmp_path / "ckpt")).resolved_blend == 1.0
+    assert request(str(tmp_path / "ckpt"), blend=0.5).resolved_blend == 0.5
+    assert request("tiny").resolved_blend == 1.0
+    for share in (float("nan"), -0.1, 1.5):
+        with pytest.raises(FinetuneError, match=r"blend must be in \[0, 1\]"):
+            request("starter", blend=share)
+    for base in ("tiny", "lerobot/smolvla_base"):
+        with pytest.raises(FinetuneError, match="no local weights to blend with"):
+            request(base, blend=0.75)

@@ -3,7 +3,9 @@
 The training runs in a `lerobot-train` subprocess (`policy.train.job.FinetuneJob`, the same
 code path as the UI panel), offline unless the base is a Hub id. Progress (step, loss, ETA)
 goes to a bar on stderr; Ctrl+C cancels and keeps the checkpoints saved so far. The newest
-checkpoint is `OUT/checkpoints/last/pretrained_model`; `eval --policy OUT` runs it.
+checkpoint is `OUT/checkpoints/last/pretrained_model`; from the starter, the few-shot recipe
+blends it with the starter's weights (`--blend`) into `OUT/blended/pretrained_model`, the run's
+policy. `eval --policy OUT` runs the run's policy.
 """
 
 from __future__ import annotations
@@ -73,6 +75,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="normalise state and action with the base checkpoint's stats, or with the demos' "
         "(lerobot's own choice; default: base for the starter or a finetuned PATH, demos "
         "from scratch, the Hub or a pretrain output)",
+    )
+    p.add_argument(
+        "--blend",
+        type=float,
+        default=None,
+        metavar="SHARE",
+        help="the finetune's share of the run's policy, the rest the base's weights (OUT/blended; "
+        f"1: none; default {FEW_SHOT.blend:g} for starter, else 1)",
     )
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="new run directory")
     p.add_argument("--save-freq", type=int, default=0, help="steps between checkpoints (0: ~4)")
@@ -144,6 +154,7 @@ def run(args: argparse.Namespace) -> int:
             lr=args.lr,
             train_backbone=args.train_backbone,
             norm_stats=args.norm_stats,
+            blend=args.blend,
             save_freq=args.save_freq,
             device=args.device or _default_device(),
             num_processes=args.num_processes,

@@ -3,7 +3,9 @@
 A checkpoint is lerobot's `pretrained_model` layout (`config.json`, `model.safetensors`,
 `policy_preprocessor.json`, `policy_postprocessor.json` + their `.safetensors` state). A user may
 name the training run dir `OUT`, `OUT/checkpoints/last/pretrained_model`, or the
-`pretrained_model` dir itself; `resolve_checkpoint` accepts all three.
+`pretrained_model` dir itself; `resolve_checkpoint` accepts all three. A run the few-shot recipe
+blended with its base (`OUT/blended/pretrained_model`, `policy.smolvla.blend`) resolves to that
+blend: the run's policy; its `checkpoints/` stay lerobot-train's own.
 
 `read_async_settings` reads the asynchronous-inference settings a checkpoint recommends for
 itself (its `card.json`'s `async` block: threshold g, aggregate function), the settings it was
@@ -26,6 +28,8 @@ from typing import Any, Final
 from policy.features import ACTION, CAMERAS, IMAGE_PREFIX, STATE, image_key
 from policy.runtime.controller import AsyncConfig
 
+#: Where a finetune run keeps its blend with its base (`policy.smolvla.blend`), the run's policy.
+BLENDED: Final = Path("blended", "pretrained_model")
 #: Files a `pretrained_model` dir must hold.
 REQUIRED_FILES: Final = ("config.json", "model.safetensors")
 #: smolvla_base's camera names for the scene cameras (camera3 = side, unused here).
@@ -61,6 +65,7 @@ def resolve_checkpoint(path: str | Path) -> Path:
     candidates = (
         p,
         p / "pretrained_model",
+        p / BLENDED,  # a run the few-shot recipe blended: its policy, before lerobot's last
         p / "checkpoints" / "last" / "pretrained_model",
     )
     for c in candidates:
@@ -263,6 +268,7 @@ def check_stats(stats: dict[str, dict[str, Any]] | None, where: str) -> None:
 
 
 __all__ = [
+    "BLENDED",
     "BASE_CAMERA_ALIASES",
     "CARD",
     "CheckpointError",

@@ -15,6 +15,9 @@ into the snapshot (`policy.train.norm`, `norm_stats`); after training the checkp
 stats are compared with the snapshot's, loudly. A base whose card names async settings (the
 starter: g and the aggregate it was measured at) passes them on: each checkpoint saved gets a
 `card.json` naming them, so a finetuned starter runs, and is evaluated, as its base does.
+Where the request's `resolved_blend` is below 1 (the few-shot recipe's from the starter), the
+last checkpoint is blended with the base (`policy.smolvla.blend`) into `OUT/blended`, the run's
+policy: what `eval --policy OUT`, the Policy list and a finetune from OUT load.
 """
 
 from __future__ import annotations
@@ -33,8 +36,10 @@ from policy.data.store import copy_dataset, held
 from policy.features import IMAGE_PREFIX
 from policy.net import hub_offline
 from policy.runtime.controller import AsyncConfig
+from policy.smolvla.blend import blend_checkpoints
 from policy.smolvla.checkpoint import (
     BASE_CAMERA_ALIASES,
+    BLENDED,
     check_features,
     is_hub_id,
     read_async_settings,
@@ -269,6 +274,14 @@ class FinetuneJob:
                 self._set(state="failed", error=f"no checkpoint was saved under {req.out_dir}")
             else:
                 check_trained_stats(ckpt, root)
+                if req.resolved_blend < 1.0 and self.base_ckpt is not None:
+                    share = req.resolved_blend
+                    blended = blend_checkpoints(self.base_ckpt, ckpt, share, req.out_dir / BLENDED)
+                    self._tail.append(
+                        f"blended {share:g} of the finetune with {1 - share:g} of {req.policy}: "
+                        f"{blended}"
+                    )
+                    self._set(checkpoint=blended)
                 self._set(state="done", step=req.steps)
         except Exception as e:  # reported in the snapshot, never swallowed
             self._set(state="failed", error=f"{type(e).__name__}: {e}")

@@ -29,10 +29,13 @@ class Recipe:
     lr: float = 1e-3  # AdamW; lerobot's cosine schedule with warm-up shrinks to fit `steps`
     train_backbone: bool = False  # True: unfreeze SigLIP and the SmolLM layers too
     step_s: float = 0.14  # [s] per step at batch 8, tiny, quiet host (about 7 steps/s)
+    #: The finetune's share of the weights of the run's policy, blended with a checkpoint
+    #: base's (WiSE-FT, `policy.smolvla.blend`) into `OUT/blended`; 1 = lerobot-train's own.
+    blend: float = 1.0
     startup_s: float = 20.0  # [s] lerobot-train's start-up before the first step
 
     def __post_init__(self) -> None:
-        if self.steps < 1 or self.batch_size < 1 or not self.lr > 0:
+        if self.steps < 1 or self.batch_size < 1 or not self.lr > 0 or not 0 < self.blend <= 1:
             raise ValueError(f"bad recipe {self}")
 
     def policy_args(self) -> list[str]:
@@ -60,15 +63,19 @@ PRETRAINED: Final = Recipe(steps=6000, step_s=0.33)
 #: Few-shot from the shipped starter (`finetune --policy starter`): 1500 steps at lr 1e-4 (its
 #: config's own 3e-4, what it was trained at, is passed over: `FinetuneRequest.resolved_lr`),
 #: the VLM trained too (`--no-train-backbone` freezes it), the starter's normalisation stats
-#: kept (`policy.train.norm`): about 9 minutes of one quiet core. On 10 demos of `zone(red)`,
-#: a place the starter was never shown, it took held-out success from 0 to 46% (lr 3e-4: 20%);
-#: on 10 new demos of `pick_place`, a task it does, it keeps 62% of layouts against its 80%
-#: (lr 3e-4: 48%) (benchmarks/README.md, "twentieth session"). Measured against it: lr 3e-5
+#: kept (`policy.train.norm`), and the last checkpoint blended with the starter, 0.75 of the
+#: finetune's weights (`policy.smolvla.blend`, into `OUT/blended`): about 9 minutes of one quiet
+#: core. On 10 demos of `zone(red)`, a place the starter was never shown, it took held-out
+#: success from 0 to 46% (the finetune alone 46%; lr 3e-4: 20%); on 10 new demos of
+#: `pick_place`, a task it does, it keeps the starter's 80% (the finetune alone 62%; lr 3e-4:
+#: 48%), and on `stack` 50% of its 56% (the finetune alone 36%) (benchmarks/README.md,
+#: "twentieth" and "twenty-third session"). Measured against the finetune alone: lr 3e-5
 #: (`pick_place` 66%, `zone(red)` 36%) and a 375-step run (`pick_place` 64%, `zone(red)` 34%;
 #: "twenty-first session"); 30-step chunks (the same within the noise over four demo sets),
 #: lerobot's image augmentation (`zone(red)` 32%) and 40 replayed expert demos (`pick_place`
-#: 62%, `zone(red)` 60%; "twenty-second session", `benchmarks/fewshot_levers.py`).
-FEW_SHOT: Final = Recipe(steps=1500, lr=1e-4, step_s=0.33)
+#: 62%, `zone(red)` 60%; "twenty-second session", `benchmarks/fewshot_levers.py`); a blend at
+#: 0.5 (`pick_place` 74%, `zone(red)` 24%; "twenty-third session").
+FEW_SHOT: Final = Recipe(steps=1500, lr=1e-4, step_s=0.33, blend=0.75)
 RECIPES: Final = {"tiny": DEFAULT, "small": SMALL, "starter": FEW_SHOT}
 
 

@@ -1,6 +1,7 @@
 """What a finetune trains, checked at the boundary: `FinetuneRequest` (datasets, base, steps,
-batch size, lr, what is normalised with) and its defaults resolved against the base (the
-few-shot recipe's lr for the starter, the stats a checkpoint base keeps), plus the lerobot-train
+batch size, lr, what is normalised with, the blend with the base) and its defaults resolved
+against the base (the few-shot recipe's lr and blend for the starter, the stats a checkpoint
+base keeps), plus the lerobot-train
 flags that follow from it alone (`backbone_args`, `eval_args`). `policy.train.job` runs it.
 Steps are optimizer steps; the lr is the peak of lerobot's warm-up and cosine schedule.
 """
@@ -49,6 +50,10 @@ class FinetuneRequest:
     eval_episodes: int = 5
     eval_task: str | None = None
     eval_seed: int = 1000
+    #: The finetune's share of the run's policy, the rest the base's weights (WiSE-FT,
+    #: `policy.smolvla.blend`, written to `OUT/blended`): 1 = none, None = the base's recipe's
+    #: (`resolved_blend`). Needs a local checkpoint base.
+    blend: float | None = None
     num_processes: int | None = None  # `accelerate launch` with this many processes (GPUs)
     extra_args: tuple[str, ...] = ()  # more lerobot-train arguments, last (e.g. `--env.*`)
 
@@ -68,6 +73,12 @@ class FinetuneRequest:
             )
         if self.eval_freq and self.eval_task is None:
             raise FinetuneError("an in-training evaluation needs a task, e.g. pick_place(red)")
+        if self.blend is not None and not (0.0 <= self.blend <= 1.0):  # also refuses NaN
+            raise FinetuneError(f"blend must be in [0, 1] (the finetune's share), got {self.blend}")
+        if self.resolved_blend < 1.0 and (self.policy in SCRATCH_BASES or is_hub_id(self.policy)):
+            raise FinetuneError(
+                f"base {self.policy!r} has no local weights to blend with; use blend 1 (none)"
+            )
         if self.norm_stats is not None and self.norm_stats not in NORM_STATS:
             raise FinetuneError(f"norm_stats must be one of {NORM_STATS}, got {self.norm_stats!r}")
         if self.norm_stats == "base" and (self.policy in SCRATCH_BASES or is_hub_id(self.policy)):
@@ -75,6 +86,14 @@ class FinetuneRequest:
                 f"base {self.policy!r} has no local stats to keep (from scratch, or on the Hub "
                 "for another robot); use norm_stats 'demos'"
             )
+
+    @property
+    def resolved_blend(self) -> float:
+        """`blend`, or the shipped starter's few-shot recipe's (`FEW_SHOT.blend`); 1 (none) for
+        any other base."""
+        if self.blend is not None:
+            return self.blend
+        return FEW_SHOT.blend if self.policy == "starter" else 1.0
 
     @property
     def resolved_lr(self) -> float | None:

@@ -2,9 +2,12 @@
 starter's it was trained from (`policy.smolvla.blend`, WiSE-FT), written as a new run that the
 Policy list then offers beside the finetune, to compare with Quick evaluation and to use.
 
-Measured (benchmarks/README.md, "Learning, twenty-third session"): after a few-shot finetune on
-a task the starter already does, a share of 0.5 gives back most of what the finetune cost it;
-after one on a task it never did, the finetune alone is better.
+A finetune from the starter is already blended at the few-shot recipe's share (0.75, its
+`OUT/blended`); this writes other shares, always from the run's finetune. Measured
+(benchmarks/README.md, "Learning, twenty-third session"): 0.75 gives back what a finetune cost a
+task the starter already does and keeps the new one; 0.5 keeps more of the starter's other
+tasks (`pick_place` 32-41 of 50 after 10 `zone(red)` demos, against 0-5) and less of the new
+place (7-12 of 50, against 23-35).
 
 `BlendView(server, gate, notify, data_dir, policy, on_done)` builds its widgets where it is
 constructed (the Finetune panel builds it in its Policy folder). The browser sends one number,
@@ -36,7 +39,7 @@ from policy.smolvla.checkpoint import CheckpointError, CheckpointMismatch
 log = logging.getLogger(__name__)
 
 CKPT: Final = Path("checkpoints", "last", "pretrained_model")  # a run dir's newest checkpoint
-DEFAULT_SHARE: Final = 0.5  # the share measured to give back most of a known task's cost
+DEFAULT_SHARE: Final = 0.5  # the other share measured: more of the starter's other tasks
 
 
 def blend_run_dir(data_dir: Path, finetune: Path, share: float) -> Path:
@@ -64,8 +67,8 @@ class BlendView:
         gui = server.gui
         self.share = gui.add_slider(
             "Finetune share", min=0.0, max=1.0, step=0.05, initial_value=DEFAULT_SHARE,
-            hint="0 = the starter, 1 = the finetune; 0.5 gave back most of what a finetune "
-            "on a task the starter already does cost it",
+            hint="0 = the starter, 1 = the finetune alone; a run from the starter is already "
+            "0.75; 0.5 keeps more of the starter's other tasks, less of the new one",
         )  # fmt: skip
         self.button = gui.add_button("Blend with the starter", hint="A new run, no training")
         self.result = gui.add_markdown("")

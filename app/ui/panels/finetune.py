@@ -320,7 +320,9 @@ class FinetunePanel:
         if p.state == "done":
             label = f"checkpoint: {job.request.out_dir.relative_to(self.data_dir)}"
             self.refresh(select=label)
-            self._notify("info", f"Finetune done: {label}; running a quick evaluation")
+            share = job.request.resolved_blend
+            mixed = f" ({share:g} of it blended with the starter)" if share < 1 else ""
+            self._notify("info", f"Finetune done: {label}{mixed}; running a quick evaluation")
             self._background(self._eval, label)
         elif p.state == "cancelled":
             kept = p.checkpoint or "none saved yet"
