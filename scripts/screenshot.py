@@ -5,10 +5,11 @@ screenshot is what a second (watching) browser sees. `--policy tiny` (or a check
 SmolVLA once its fast path serves: the counters say which path and threads, the Cameras panel
 shows the frames the policy was given.
 
-With `--diagnose DATASET`, the Policy folder's Open-loop check of `--policy` on that dataset.
+With `--diagnose DATASET`, the Policy folder's Open-loop check of `--policy` on that dataset;
+with `--blend RUN`, its Blend with the starter on that finetune run.
 
 Run: `.venv/bin/python scripts/screenshot.py [--out docs/screenshot.png] [--classroom |
---first-load | --teleop | --diagnose DATASET] [--policy tiny --latency 0] [--seed 3]`.
+--first-load | --teleop | --diagnose DATASET | --blend RUN] [--policy tiny --latency 0] [--seed 3]`.
 """
 
 from __future__ import annotations
@@ -122,6 +123,37 @@ def diagnose(args: argparse.Namespace) -> None:
         shutil.rmtree(data, ignore_errors=True)
 
 
+def blend(args: argparse.Namespace) -> None:
+    """The Policy folder's Blend with the starter: the run `--blend` (its newest checkpoint,
+    copied into a fresh data dir's runs/) blended at `--share` by a click in the browser; the
+    shot is the sidebar with the new run chosen in the Policy list."""
+    import shutil
+    import tempfile
+
+    data = Path(tempfile.mkdtemp(prefix="shot-data-"))
+    last = Path("checkpoints", "last", "pretrained_model")
+    shutil.copytree(args.blend / last, data / "runs" / args.blend.name / last)
+    app = Playground(ServeConfig(port=0, seed=args.seed, data_dir=data))
+    app.start()
+    try:
+        panel = app.finetune_panel
+        panel.policy.value = f"checkpoint: runs/{args.blend.name}"
+        panel.blend.share.value = args.share
+        with browser_page(f"http://127.0.0.1:{app.port}", 1400, 1100) as page:
+            time.sleep(3)
+            for folder in ("Instruction", "Cameras", "Record", "Finetune"):  # room for it
+                with contextlib.suppress(Exception):
+                    page.get_by_text(folder, exact=True).first.click(timeout=2000)
+            page.get_by_text("Blend with the starter", exact=True).first.click()
+            page.get_by_role("button", name="Blend with the starter").click()
+            wait_until(lambda: "of the starter" in panel.blend.result.content, 120, "the blend")
+            print(panel.blend.result.content)
+            save(page, args)
+    finally:
+        app.stop()
+        shutil.rmtree(data, ignore_errors=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("docs/screenshot.png"))
@@ -137,10 +169,13 @@ def main() -> None:
                     help="the Open-loop check of --policy (a Policy list label's start, e.g. "
                     "starter) on this dataset")  # fmt: skip
     ap.add_argument("--joint", default="shoulder_pan.pos", help="the joint --diagnose plots")
+    ap.add_argument("--blend", type=Path, metavar="RUN", help="Blend with the starter on RUN")
+    ap.add_argument("--share", type=float, default=0.5, help="--blend's finetune share")
     ap.add_argument("--horizon", type=int, default=0, help="--diagnose's steps ahead")
     args = ap.parse_args()
     for flag, shot in ((args.classroom, classroom), (args.first_load, first_load),
-                       (args.teleop, teleop), (args.diagnose, diagnose)):  # fmt: skip
+                       (args.teleop, teleop), (args.diagnose, diagnose),
+                       (args.blend, blend)):  # fmt: skip
         if flag:
             shot(args)
             return
