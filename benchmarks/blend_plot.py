@@ -58,8 +58,11 @@ def main() -> None:
     width = 0.8 / len(ARMS)
     for i, (arm, legend) in enumerate(ARMS.items()):
         pct = [100 * r[0] / r[1] if (r := row[arm]) else np.nan for row in table.values()]
-        ax.bar(x + (i - (len(ARMS) - 1) / 2) * width, pct, width, label=legend, color=COLOURS[i])
-    ax.set_xticks(x, list(table))
+        bars = ax.bar(
+            x + (i - (len(ARMS) - 1) / 2) * width, pct, width, label=legend, color=COLOURS[i]
+        )
+        ax.bar_label(bars, fmt="%.0f", fontsize=7, padding=1)
+    ax.set_xticks(x, [title.replace(", ", "\n") for title in table])
     ax.set_ylabel("held-out success [%] (50 layouts)")
     ax.set_ylim(0, 100)
     ax.set_title("10 new demos, few-shot from the starter: the finetune blended with the starter")
