@@ -1,5 +1,5 @@
-"""Shared fixtures: a default tabletop per test module, a bare viser server, and a running
-playground on a free loopback port."""
+"""Shared fixtures: a default tabletop per test module, a bare viser server, the Finetune panel
+on it, and a running playground on a free loopback port."""
 
 from __future__ import annotations
 
@@ -12,6 +12,8 @@ import pytest
 
 if TYPE_CHECKING:
     import viser
+
+    from app.ui.panels.finetune import FinetunePanel
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -42,6 +44,29 @@ def server() -> Iterator[viser.ViserServer]:
         yield s
     finally:
         s.stop()
+
+
+@pytest.fixture
+def finetune_panel(
+    server: viser.ViserServer, tmp_path: Path
+) -> Iterator[tuple[FinetunePanel, list[tuple[str, str]]]]:
+    """The Finetune panel (and its Policy folder) on `server`, on an empty data dir under
+    `tmp_path`, running the scripted expert; and the (level, text) notifications it sent."""
+    from app.runtime.policy_runtime import PolicyRuntime
+    from app.ui.panels.finetune import FinetunePanel
+    from policy.expert.scripted import ScriptedExpert
+    from policy.runtime.controller import AsyncConfig
+
+    data = tmp_path / "data"
+    data.mkdir()
+    env = TabletopEnv()
+    runtime = PolicyRuntime(env.model, ScriptedExpert(env.model), AsyncConfig())
+    messages: list[tuple[str, str]] = []
+    panel = FinetunePanel(server, runtime, data, lambda lvl, text: messages.append((lvl, text)))
+    try:
+        yield panel, messages
+    finally:
+        runtime.close()
 
 
 @pytest.fixture

@@ -6,38 +6,23 @@ are refused with what to do, and nothing already saved is changed or left half-w
 from __future__ import annotations
 
 import shutil
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 import torch
-import viser
 from safetensors.torch import load_file, save_file
 
-from app.runtime.policy_runtime import PolicyRuntime
 from app.ui.panels.finetune import FinetunePanel
-from policy.expert.scripted import ScriptedExpert
-from policy.runtime.controller import AsyncConfig
 from policy.smolvla.blend import WEIGHTS
 from policy.smolvla.starter import starter_checkpoint
-from scenes.env import TabletopEnv
 
 Messages = list[tuple[str, str]]
 CKPT = Path("checkpoints", "last", "pretrained_model")
 
 
 @pytest.fixture
-def panel(server: viser.ViserServer, tmp_path: Path) -> Iterator[tuple[FinetunePanel, Messages]]:
-    data = tmp_path / "data"
-    data.mkdir()
-    env = TabletopEnv()
-    runtime = PolicyRuntime(env.model, ScriptedExpert(env.model), AsyncConfig())
-    messages: Messages = []
-    p = FinetunePanel(server, runtime, data, lambda lvl, text: messages.append((lvl, text)))
-    try:
-        yield p, messages
-    finally:
-        runtime.close()
+def panel(finetune_panel: tuple[FinetunePanel, Messages]) -> tuple[FinetunePanel, Messages]:
+    return finetune_panel  # tests/conftest.py
 
 
 def finetune_run(data_dir: Path, name: str, action_shift: float = 0.0) -> Path:

@@ -7,7 +7,7 @@ what to do. The running policy is never touched."""
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -15,12 +15,9 @@ import pytest
 import viser
 
 from app.classroom.gate import Gate
-from app.runtime.policy_runtime import PolicyRuntime
 from app.ui.panels.diagnose import DiagnoseView
 from app.ui.panels.finetune import FinetunePanel
-from policy.expert.scripted import ScriptedExpert
 from policy.features import FEATURE_NAMES
-from policy.runtime.controller import AsyncConfig
 from policy.types import ActionChunk, Observation, Policy
 from scenes.env import TabletopEnv
 from tests.test_diagnose import StatePlusOne
@@ -30,17 +27,8 @@ Messages = list[tuple[str, str]]
 
 
 @pytest.fixture
-def panel(server: viser.ViserServer, tmp_path: Path) -> Iterator[tuple[FinetunePanel, Messages]]:
-    data = tmp_path / "data"
-    data.mkdir()
-    env = TabletopEnv()
-    runtime = PolicyRuntime(env.model, ScriptedExpert(env.model), AsyncConfig())
-    messages: Messages = []
-    p = FinetunePanel(server, runtime, data, lambda lvl, text: messages.append((lvl, text)))
-    try:
-        yield p, messages
-    finally:
-        runtime.close()
+def panel(finetune_panel: tuple[FinetunePanel, Messages]) -> tuple[FinetunePanel, Messages]:
+    return finetune_panel  # tests/conftest.py
 
 
 def _finish(view: DiagnoseView) -> None:

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import logging
 import shutil
-import threading
 from collections.abc import Callable
 from pathlib import Path
 from typing import Final
@@ -33,6 +32,7 @@ from app.classroom.checks import Refused, finite_in
 from app.classroom.gate import Gate
 from app.classroom.roles import Right
 from app.runtime.catalog import RUNS_DIR
+from app.ui.panels.one_job import OneJob
 from app.ui.text import md_escape
 from policy.smolvla.checkpoint import CheckpointError, CheckpointMismatch
 
@@ -63,7 +63,7 @@ class BlendView:
         `ValueError` for an unknown one; `on_done(run_dir)` is called with each new blend."""
         self.server, self.gate, self._notify = server, gate, notify
         self.data_dir, self._policy, self._on_done = Path(data_dir), policy, on_done
-        self._busy = threading.Lock()
+        self._job = OneJob("blend")
         gui = server.gui
         self.share = gui.add_slider(
             "Finetune share", min=0.0, max=1.0, step=0.05, initial_value=DEFAULT_SHARE,
@@ -91,20 +91,17 @@ class BlendView:
         out = blend_run_dir(self.data_dir, finetune, share)
         if (out / CKPT).exists():
             return self._refuse(f"already blended at this share: choose {out.name} in the list")
-        if not self._busy.acquire(blocking=False):
+
+        def first() -> None:
+            self.result.content = f"blending {md_escape(label)} ..."
+
+        if not self._job.start(self._run, label, finetune, share, out, first=first):
             return self._refuse("A blend is being written; wait for it to finish.")
-        self.result.content = f"blending {md_escape(label)} ..."
-        threading.Thread(
-            target=self._run, args=(label, finetune, share, out), name="blend", daemon=True
-        ).start()
         return True
 
     def wait(self, timeout_s: float) -> bool:
         """Block until no blend runs (tests, shutdown); False on timeout."""
-        if not self._busy.acquire(timeout=timeout_s):
-            return False
-        self._busy.release()
-        return True
+        return self._job.wait(timeout_s)
 
     def _refuse(self, text: str) -> bool:
         self.result.content = f"**Not blended:** {md_escape(text)}"
@@ -133,7 +130,6 @@ class BlendView:
         finally:
             if not (out / CKPT).exists():  # nothing half-written is left to refuse the next try
                 shutil.rmtree(out, ignore_errors=True)
-            self._busy.release()
 
 
 __all__ = ["DEFAULT_SHARE", "BlendView", "blend_run_dir"]

@@ -18,7 +18,6 @@ gripper [0..100]).
 from __future__ import annotations
 
 import logging
-import threading
 from collections.abc import Callable
 from pathlib import Path
 
@@ -33,6 +32,7 @@ from app.classroom.roles import Right
 from app.errors import CliError
 from app.limits import DIAGNOSE_FRAMES, DIAGNOSE_HORIZON_MAX
 from app.runtime.policies import load_policy
+from app.ui.panels.one_job import OneJob
 from app.ui.text import md_escape
 from policy.features import FEATURE_NAMES
 from policy.train.diagnose import DiagnoseError, OpenLoop, open_loop
@@ -80,7 +80,7 @@ class DiagnoseView:
         self.server, self.gate, self._notify = server, gate, notify
         self._policy, self._load = policy, load or _stock_loader(model)
         self._datasets: dict[str, Path] = {}
-        self._busy = threading.Lock()
+        self._job = OneJob("open-loop-check")
         self._last: OpenLoop | None = None
         self._build()
 
@@ -134,24 +134,18 @@ class DiagnoseView:
             policy_label, spec = self._policy()
         except (ValueError, Refused) as e:
             return self._refuse(str(e))
-        if not self._busy.acquire(blocking=False):
+
+        def first() -> None:
+            self.bar.value = 0.0
+            self.result.content = f"loading {md_escape(policy_label)} ..."
+
+        if not self._job.start(self._run, policy_label, spec, root, horizon, first=first):
             return self._refuse("An open-loop check is running; wait for it to finish.")
-        self.bar.value = 0.0
-        self.result.content = f"loading {md_escape(policy_label)} ..."
-        threading.Thread(
-            target=self._run,
-            args=(policy_label, spec, root, horizon),
-            name="open-loop-check",
-            daemon=True,
-        ).start()
         return True
 
     def wait(self, timeout_s: float) -> bool:
         """Block until no check runs (tests, shutdown); False on timeout."""
-        if not self._busy.acquire(timeout=timeout_s):
-            return False
-        self._busy.release()
-        return True
+        return self._job.wait(timeout_s)
 
     def _refuse(self, text: str) -> bool:
         self.result.content = f"**Not checked:** {md_escape(text)}"
@@ -168,8 +162,6 @@ class DiagnoseView:
             log.exception("open-loop check of %s failed", label)
             self.result.content = f"**The policy failed:** {md_escape(f'{type(e).__name__}: {e}')}"
             self._notify("error", f"Open-loop check of {label} failed: {type(e).__name__}: {e}")
-        finally:
-            self._busy.release()
 
     def _check(self, label: str, spec: str, root: Path, horizon: int) -> None:
         policy = self._load(spec)
