@@ -25,7 +25,7 @@ import json
 import math
 import shutil
 from pathlib import Path
-from typing import Any, Final
+from typing import Final
 
 import numpy as np
 from safetensors.torch import load_file, save_file
@@ -35,6 +35,7 @@ from policy.smolvla.checkpoint import (
     CARD,
     CheckpointError,
     CheckpointMismatch,
+    read_card,
     resolve_checkpoint,
 )
 from policy.train.norm import processor_stats
@@ -49,22 +50,10 @@ def check_share(share: float) -> float:
     return float(share)
 
 
-def _card(ckpt: Path) -> dict[str, Any]:
-    """`ckpt`'s card (its async and sampling settings), {} without one."""
-    f = ckpt / CARD
-    if not f.is_file():
-        return {}
-    try:
-        card = json.loads(f.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise CheckpointError(f"{f} is not valid JSON: {e}") from e
-    return card if isinstance(card, dict) else {}
-
-
 def finetune_of(ckpt: Path) -> Path:
     """The finetune a blend was made of (its card's `blend.tuned`), `ckpt` itself for anything
     else: blending a blend again re-blends its finetune, so a share is always the finetune's."""
-    source = _card(ckpt).get("blend", {})
+    source = read_card(ckpt).get("blend", {})
     tuned = source.get("tuned") if isinstance(source, dict) else None
     if tuned is None:
         return ckpt
@@ -119,7 +108,7 @@ def blend_checkpoints(base: str | Path, tuned: str | Path, share: float, out: st
             raise
         raise CheckpointError(f"cannot read the processors' stats: {type(e).__name__}: {e}") from e
     mixed = {k: ((1.0 - share) * a[k] + share * b[k]).to(a[k].dtype).contiguous() for k in a}
-    card = _card(tuned_dir)  # a broken card is refused before anything is written
+    card = read_card(tuned_dir)  # a broken card is refused before anything is written
     tmp = out.with_name(out.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     shutil.copytree(tuned_dir, tmp)

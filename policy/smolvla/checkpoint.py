@@ -107,19 +107,26 @@ def read_config(ckpt: Path) -> dict[str, Any]:
 CARD: Final = "card.json"
 
 
+def read_card(ckpt: Path) -> dict[str, Any]:
+    """`ckpt/card.json` as a dict: {} where there is none or it holds no JSON object;
+    `CheckpointError` where it is unreadable."""
+    f = ckpt / CARD
+    if not f.is_file():
+        return {}
+    try:
+        card = json.loads(f.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"{f} is not valid JSON: {e}") from e
+    return card if isinstance(card, dict) else {}
+
+
 def read_async_settings(ckpt: Path) -> AsyncConfig | None:
     """The async settings `ckpt/card.json` recommends (`{"async": {"threshold": g,
     "aggregate": name}}`), or None where there is no card or it names none. A card that is
     unreadable or names a bad g or an unknown aggregate raises `CheckpointError`: a
     checkpoint that would silently run at other settings than it says is malformed."""
     f = ckpt / CARD
-    if not f.is_file():
-        return None
-    try:
-        card = json.loads(f.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise CheckpointError(f"{f} is not valid JSON: {e}") from e
-    block = card.get("async") if isinstance(card, dict) else None
+    block = read_card(ckpt).get("async")
     if block is None:
         return None
     if not isinstance(block, dict) or set(block) - {"threshold", "aggregate", "why"}:
@@ -153,13 +160,7 @@ def read_noise_scale(ckpt: Path) -> float | None:
     {"noise_scale": s}}`), or None where there is no card or it names none. A bad block
     raises `CheckpointError`, as in `read_async_settings`."""
     f = ckpt / CARD
-    if not f.is_file():
-        return None
-    try:
-        card = json.loads(f.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise CheckpointError(f"{f} is not valid JSON: {e}") from e
-    block = card.get("sampling") if isinstance(card, dict) else None
+    block = read_card(ckpt).get("sampling")
     if block is None:
         return None
     if (
@@ -181,13 +182,7 @@ def write_async_card(
     (its `sampling` block), each where given, keeping a card it has with those blocks
     replaced; `what` says where the checkpoint came from. Returns the file."""
     f = ckpt / CARD
-    card: dict[str, Any] = {"what": what}
-    if f.is_file():
-        try:
-            old = json.loads(f.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-            raise CheckpointError(f"{f} is not valid JSON: {e}") from e
-        card = old if isinstance(old, dict) else card
+    card = read_card(ckpt) or {"what": what}
     if settings is not None:
         card["async"] = {"threshold": settings.threshold, "aggregate": settings.aggregate}
     if noise_scale is not None:
@@ -279,6 +274,7 @@ __all__ = [
     "NOISE_SCALE_RANGE",
     "check_noise_scale",
     "read_async_settings",
+    "read_card",
     "read_noise_scale",
     "read_config",
     "resolve_checkpoint",
