@@ -318,7 +318,7 @@ class FinetunePanel:
             time.sleep(POLL_S)
         self.start_button.disabled, self.cancel_button.disabled = False, True
         if p.state == "done":
-            label = f"checkpoint: {job.request.out_dir.relative_to(self.data_dir)}"
+            label = self._run_label(job.request.out_dir)
             self.refresh(select=label)
             share = job.request.resolved_blend
             mixed = f" ({share:g} of it blended with the starter)" if share < 1 else ""
